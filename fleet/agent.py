@@ -1,39 +1,48 @@
-"""The per-robot agent: sense -> estimate -> publish -> control -> actuate, at ``rate_hz``.
+"""The per-robot agent: sense -> estimate -> publish -> control -> guard -> actuate.
 
 One :class:`Agent` drives one robot (DESIGN.md "Data flow on one robot")::
 
     motor board encoders --+                      neighbours' States (Zenoh callback)
     UWB tag (<= 10 Hz) ----+-> PlanarEstimator -> State --publish--> <prefix>/<id>/state
                                                   |
-                     ConsensusController <--------+--- latest State of each in-neighbour
-                            | v_cmd (world frame)
+                     ConsensusController <--------+--- latest State of each in-neighbour,
+                            | v_cmd (world frame)      its t_ns moved onto our clock
                             v
-            kinematics (heading 0, omega 0) -> limit -> SETPOINT -> motor board
+             fleet.safety (geofence, separation) -> kinematics (heading hold)
+                            -> wheel limit -> SETPOINT -> motor board
 
-Choices and simplifications, to be lifted later:
+Clocks. Each State is stamped with its sender's wall clock. :class:`~fleet.clock_sync.
+ClockSync` pings every in-neighbour (NTP-style, ``Bus.ping``) and keeps the offset of the
+minimum-delay exchange; a neighbour's stamp minus that offset is our wall clock, which is
+mapped onto ``time.monotonic()`` (the controller's time base) with the wall-minus-
+monotonic offset taken at start. A neighbour whose offset is not known yet is not used
+(the robot holds with reason ``clock_sync``). ``clock_offset_ns`` shifts this agent's
+wall clock: a robot without NTP, for tests on one host.
 
-* **Heading hold.** There is no heading sensor in the loop yet: the agent assumes the
-  robot's heading stays 0 (the emulator starts robots at heading 0) and always commands
-  ``omega = 0``. Encoder velocities are turned into world velocities at heading 0 too.
-  A heading estimate (encoder-integrated omega, corrected by UWB track) is the next step.
-* **One clock.** Neighbours' ``t_ns`` are taken to be on this host's wall clock (offset
-  0), which holds when every agent runs on one host. On several hosts the NTP-style
-  offset from ``Bus.ping`` (``fleet.messages.ping_delay_offset_ns``) must be subtracted
-  per neighbour: that is the next step, and :attr:`Agent.clock_offsets_ns` is where it
-  will go. Internally the controller runs on ``time.monotonic()``; wall-clock stamps are
-  mapped to it with the wall-minus-monotonic offset measured once at start.
-* **UWB.** ``pos_get`` gives the tag's own 3-D solution (x, y, z); the agent uses its
-  x, y (the tag API takes no height hint, and the tag's solver already knows the anchors'
-  heights). A reading is fused only when the position changed (the tag repeats its last
-  fix between updates); its freshness for the safety check is the time it was polled.
+Heading. UWB gives no heading, so the robot must be placed at heading 0 (x of its body
+along the room's x) and the agent holds it there: the heading is integrated from the
+wheel encoders and ``omega = -K_HEADING * heading`` (capped) is commanded with every
+velocity, which also turns the encoder velocities into the world frame.
 
-Safety (minimal but real): the wheels are commanded to zero, and zero keeps being sent so
-the board's watchdog (configured to :data:`WATCHDOG_MS`) stays fed, while any in-neighbour's
-latest State is older than ``stale_s`` (or none has arrived yet), the last UWB reading is
-older than ``uwb_stale_s``, or there is no position estimate yet. The controller is
-re-seeded when the robot resumes. On every exit (the stop event, Ctrl-C, an exception)
-the wheels are zeroed and everything is closed; a loop that hangs is stopped by the
-board's own watchdog.
+Safety, on by default, from ``[safety]``: the controller's speed and acceleration limits;
+the velocity guard of :mod:`fleet.safety` (room geofence, minimum separation from every
+robot whose State arrived within the stale limit); and a *hold* (wheels at zero, kept
+being sent so the board's watchdog of :data:`WATCHDOG_MS` stays fed, controller re-seeded
+on resume) while any of these holds, checked in this order: the board's e-stop is
+engaged, the motor link is lost or its encoder reports are older than
+``motor_stale_s``, there is no position yet, the last UWB reading is older than
+``uwb_stale_s``, a neighbour's clock offset is unknown, a neighbour's State is older than
+``neighbour_stale_s``; and, until the robot has first moved, some robot of the fleet has
+not reported itself ready (``start_together``: each State carries ``ready``, true when
+none of the conditions before holds the sender; robots that started one by one would
+leave the formation drifting with the momentum the first ones built alone). The robot
+resumes by itself when the cause is gone, except for
+the e-stop, which only an operator releases (``release_estop``). Every hold and guard
+action is logged and counted (:class:`AgentStats`, and the diag message).
+
+Exit: on the stop event (Ctrl-C, SIGTERM) and on any unhandled error the board's e-stop
+is engaged; at the end of ``duration_s`` the wheels are only zeroed. A loop that hangs is
+stopped by the board's watchdog.
 """
 
 from __future__ import annotations
@@ -44,20 +53,25 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import zenoh
 
+from firmware_iface.errors import DeviceError, FirmwareError
 from firmware_iface.motor import MotorBoard, Received
 from firmware_iface.motor_messages import EncoderReport
 from firmware_iface.uwb import Reading, UwbPoller, UwbTag
 from fleet.bus import Bus
+from fleet.clock_sync import ClockSync
 from fleet.config import FleetConfig
 from fleet.controller import ConsensusController, ControllerParams, Link, TimedState
+from fleet.diag import RingStats, encode_diag, percentiles_ms
 from fleet.errors import FleetError
 from fleet.estimator import PlanarEstimator
 from fleet.kinematics import OmniGeometry, limit_wheel_speeds, wheels_to_world, world_to_wheels
 from fleet.messages import SeqFilter, State
+from fleet.safety import Fence, guard_velocity
 
 __all__ = ["WATCHDOG_MS", "Agent", "AgentStats"]
 
@@ -66,31 +80,69 @@ log = logging.getLogger(__name__)
 SIM_DEVICE = "sim"
 WATCHDOG_MS = 250
 UWB_RATE_MAX_HZ = 10.0
-MAX_SPEED_MPS = 0.5  # the controller's speed limit (the robot does 1.2 m/s)
-MAX_ACCEL_MPS2 = 1.0
 WHEEL_LIMIT_FRACTION = 0.9  # of the board's speed limit, which NACKs anything above
 MAX_LINEAR_SPEED_MPS = 1.2  # the robot's top speed in its slowest direction
+K_HEADING = 2.0  # 1/s: heading-hold gain
+MAX_OMEGA = 1.0  # rad/s
+DIAG_PERIOD_S = 1.0
+TIMING_WINDOW_S = 60.0
+
+# Hold reasons (the part before ":" in AgentStats.stop_reason; counted in reasons).
+ESTOP = "estop"
+MOTOR_LOST = "motor_lost"
+MOTOR_STALE = "motor_stale"
+NO_POSITION = "no_position"
+UWB_STALE = "uwb_stale"
+CLOCK_SYNC = "clock_sync"
+NEIGHBOUR_STALE = "neighbour_stale"
+WAITING_FOR_FLEET = "waiting_for_fleet"
 
 
 @dataclass
 class AgentStats:
-    """Counters of one run; read from any thread (plain ints, updated by the loop)."""
+    """Counters of one run; read from any thread (plain values, updated by the loop)."""
 
     loops: int = 0
     overruns: int = 0  # periods whose deadline had already passed when the step ended
-    safety_stops: int = 0  # times the robot went from driving to stopped
+    safety_stops: int = 0  # times the robot went from driving to holding
     stopped: bool = True  # the wheels are held at zero right now
     stop_reason: str = "starting"
     published: int = 0
-    neighbour_states: int = 0  # States received from in-neighbours
+    neighbour_states: int = 0  # States from in-neighbours that passed the seq filter
     uwb_fixes: int = 0  # fixes fused into the estimator
     uwb_rejected: int = 0
     encoder_reports: int = 0
-    reasons: dict[str, int] = field(default_factory=dict)  # safety stops by reason
+    motor_errors: int = 0  # writes that failed (board unplugged)
+    reconfigures: int = 0  # the board was configured again after a reconnect
+    estop_engaged: bool = False  # this agent engaged the e-stop on exit
+    reasons: dict[str, int] = field(default_factory=dict)  # holds by reason
+    actions: dict[str, int] = field(default_factory=dict)  # guard actions (steps limited)
+    seq_drops: dict[str, int] = field(default_factory=dict)  # old / duplicate States
+
+
+@dataclass(frozen=True, slots=True)
+class _Seen:
+    """Another robot's latest State, with our monotonic receive time (s)."""
+
+    state: State
+    rx_mono: float
+
+
+@dataclass
+class _Neighbour:
+    """Per in-neighbour numbers for the diag message."""
+
+    latency: RingStats
+    states: int = 0
+    ages: list[float] = field(default_factory=list)  # ages at use since the last diag
 
 
 def _wrap_i32(delta: int) -> int:
     return (delta + (1 << 31)) % (1 << 32) - (1 << 31)
+
+
+def _wrap_angle(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class Agent:
@@ -98,7 +150,8 @@ class Agent:
 
     ``motor_url``/``uwb_url`` override the robot's configured devices (which must then not
     be ``"sim"``: the emulator's ptys are given explicitly). ``zenoh`` is the session
-    config (see :func:`fleet.bus.zenoh_config`).
+    config (see :func:`fleet.bus.zenoh_config`). ``release_estop`` lets the agent release
+    an e-stop it finds engaged at start.
     """
 
     def __init__(
@@ -109,8 +162,8 @@ class Agent:
         motor_url: str | None = None,
         uwb_url: str | None = None,
         zenoh: zenoh.Config,
-        stale_s: float = 0.5,
-        uwb_stale_s: float = 1.0,
+        clock_offset_ns: int = 0,
+        release_estop: bool = False,
     ) -> None:
         robots = {r.id: r for r in cfg.robots}
         if robot_id not in robots:
@@ -127,8 +180,12 @@ class Agent:
                     f"(fleet emulate prints it) with --{what}"
                 )
         self.zenoh_config = zenoh
-        self.stale_s = stale_s
-        self.uwb_stale_s = uwb_stale_s
+        self.safety = cfg.safety
+        try:
+            self.fence: Fence | None = Fence.from_room(cfg.room, cfg.safety.fence_margin)
+        except ValueError as exc:
+            raise FleetError(f"[safety]: {exc}") from None
+        self.release_estop = release_estop
         self.period_s = 1.0 / cfg.fleet.rate_hz
         self.links = {
             d.source: Link(d.weight, np.array(robots[d.source].offset))
@@ -136,60 +193,115 @@ class Agent:
             if d.target == robot_id
         }
         self.offset = np.array(robot.offset)
-        # neighbour id -> its clock minus ours (ns); 0 on one host (see the module doc)
-        self.clock_offsets_ns: dict[str, int] = dict.fromkeys(self.links, 0)
+        self._clock_offset_ns = int(clock_offset_ns)
         self.stats = AgentStats()
         self._lock = threading.Lock()
-        self._latest: dict[str, State] = {}
+        self._seen: dict[str, _Seen] = {}  # every other robot (separation)
         self._seq = SeqFilter()  # old, duplicate and restarted senders (fleet.messages)
-        self._wall_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+        window = max(1, round(TIMING_WINDOW_S * cfg.fleet.rate_hz))
+        self._periods = RingStats(window)
+        self._nb = {j: _Neighbour(RingStats(window)) for j in self.links}
+        self._clock_sync: ClockSync | None = None
+        self._bus: Bus | None = None
+        self._wall_minus_mono_ns = self.clock_ns() - time.monotonic_ns()
 
-    # -- neighbours (Zenoh threads) ------------------------------------------------------
+    def clock_ns(self) -> int:
+        """This robot's wall clock (ns since the epoch, plus ``clock_offset_ns``)."""
+        return time.time_ns() + self._clock_offset_ns
+
+    # -- other robots' States (Zenoh threads) ----------------------------------------------
 
     def _on_state(self, state: State) -> None:
-        if state.id not in self.links:
-            return
+        rx_wall = self.clock_ns()
+        rx_mono = time.monotonic()
+        sync = self._clock_sync
+        offset = None if sync is None else sync.offset_ns(state.id)
         with self._lock:
-            if self._seq.check_state(state).accepted:
-                self._latest[state.id] = state
-            self.stats.neighbour_states += 1
+            verdict = self._seq.check_state(state)
+            if not verdict.accepted:
+                key = str(verdict)
+                self.stats.seq_drops[key] = self.stats.seq_drops.get(key, 0) + 1
+                return
+            self._seen[state.id] = _Seen(state, rx_mono)
+            nb = self._nb.get(state.id)
+            if nb is not None:
+                self.stats.neighbour_states += 1
+                nb.states += 1
+                if offset is not None:
+                    nb.latency.add((rx_wall - (state.t_ns - offset)) / 1e9)
 
-    def _neighbours(self) -> dict[str, TimedState]:
-        """Latest neighbour States on this robot's monotonic clock (s)."""
+    def _snapshot(self) -> dict[str, _Seen]:
         with self._lock:
-            latest = dict(self._latest)
+            return dict(self._seen)
+
+    def _neighbours(self, seen: dict[str, _Seen]) -> tuple[dict[str, TimedState], str]:
+        """In-neighbours' latest States on our monotonic clock (s), and the first hold
+        reason they give (``""`` if none)."""
         out: dict[str, TimedState] = {}
-        for j, s in latest.items():
-            t_ns = s.t_ns - self.clock_offsets_ns.get(j, 0) - self._wall_minus_mono_ns
+        sync = self._clock_sync
+        for j in self.links:
+            got = seen.get(j)
+            offset = None if sync is None else sync.offset_ns(j)
+            if got is None:
+                continue
+            if offset is None:
+                return out, f"{CLOCK_SYNC}:{j}"
+            s = got.state
+            t_ns = s.t_ns - offset - self._wall_minus_mono_ns
             out[j] = TimedState(t_ns / 1e9, np.array(s.pos), np.array(s.vel))
+        return out, ""
+
+    def reset_timing(self) -> None:
+        """Start the diag's timing windows afresh (loop periods, neighbour latencies and
+        ages, loop and overrun counts): a benchmark leaves its start-up out this way."""
+        with self._lock:
+            self._periods.clear()
+            for nb in self._nb.values():
+                nb.latency.clear()
+                nb.ages.clear()
+            self.stats.loops = 0
+            self.stats.overruns = 0
+
+    def drops(self) -> dict[str, int]:
+        """Every bad or unusable State dropped so far: the bus's decode drops (malformed,
+        missing keys, wrong types, non-finite, unknown robot, key mismatch) and the seq
+        filter's (old, duplicate)."""
+        out = {} if self._bus is None else self._bus.drops()
+        with self._lock:
+            for k, n in self.stats.seq_drops.items():
+                out[k] = out.get(k, 0) + n
         return out
 
     # -- the loop --------------------------------------------------------------------------
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Open the devices and the bus, run the loop until ``stop`` is set (or for
-        ``duration_s``), then zero the wheels and close everything. Errors propagate."""
+        ``duration_s``), then stop the robot and close everything. Errors propagate,
+        after the e-stop is engaged."""
         motor: MotorBoard | None = None
         tag: UwbTag | None = None
         poller: UwbPoller | None = None
         bus: Bus | None = None
+        estop = True
         try:
             motor = MotorBoard(self.motor_url)
             motor.configure(WATCHDOG_MS, max(1, min(1000, round(self.cfg.fleet.rate_hz))))
             info = motor.info()
-            geometry = OmniGeometry(info.wheel_radius_m, info.base_radius_m)
-            wheel_limit = WHEEL_LIMIT_FRACTION * MAX_LINEAR_SPEED_MPS / info.wheel_radius_m
+            self._check_estop(motor)
             tag = UwbTag(self.uwb_url)
             poller = UwbPoller(tag, min(UWB_RATE_MAX_HZ, self.cfg.fleet.rate_hz)).start()
-            bus = Bus(self.cfg.key_prefix, self.robot_id, self.zenoh_config).open()
+            bus = Bus(self.cfg.key_prefix, self.robot_id, self.zenoh_config, clock=self.clock_ns)
+            bus.open()
+            self._bus = bus
             bus.subscribe_states(self._on_state, frozenset(self.cfg.robot_ids))
-            self._loop(
-                stop, duration_s, motor, poller, bus, geometry, info.ticks_per_rev, wheel_limit
-            )
+            self._clock_sync = ClockSync(bus.ping, self.links).start()
+            finished = _Loop(self, motor, poller, bus, info).run(stop, duration_s)
+            estop = not finished
         finally:
+            if self._clock_sync is not None:
+                self._clock_sync.stop()
             if motor is not None:
-                with contextlib.suppress(Exception):
-                    motor.set_wheel_speeds(0.0, 0.0, 0.0)
+                self._stop_motor(motor, estop)
             self.stats.stopped = True
             for closer in (
                 poller.stop if poller is not None else None,
@@ -203,121 +315,318 @@ class Agent:
                     except Exception:  # keep closing the rest
                         log.exception("%s: closing failed", self.robot_id)
 
-    def _loop(
-        self,
-        stop: threading.Event,
-        duration_s: float | None,
-        motor: MotorBoard,
-        poller: UwbPoller,
-        bus: Bus,
-        geometry: OmniGeometry,
-        ticks_per_rev: int,
-        wheel_limit: float,
+    def _check_estop(self, motor: MotorBoard) -> None:
+        status = motor.heartbeat()
+        if status.estopped:
+            if self.release_estop:
+                log.warning("%s: releasing the board's e-stop (--release-estop)", self.robot_id)
+                motor.estop(False)
+            else:
+                log.warning(
+                    "%s: the board's e-stop is engaged; the robot holds until it is "
+                    "released (fleet agent --release-estop)",
+                    self.robot_id,
+                )
+
+    def _stop_motor(self, motor: MotorBoard, estop: bool) -> None:
+        with contextlib.suppress(Exception):
+            motor.set_wheel_speeds(0.0, 0.0, 0.0)
+        if estop:
+            try:
+                motor.estop(True)
+                self.stats.estop_engaged = True
+                log.warning("%s: e-stop engaged", self.robot_id)
+            except (FirmwareError, OSError) as exc:
+                log.error("%s: could not engage the e-stop: %s", self.robot_id, exc)
+
+    # -- diagnostics -----------------------------------------------------------------------
+
+    def diag(self, now: float, seq: int, extra: dict[str, Any]) -> dict[str, Any]:
+        """The diag map of DESIGN.md / :mod:`fleet.diag` (called by the loop)."""
+        with self._lock:
+            periods = self._periods.values()
+        nominal = self.period_s
+        st = self.stats
+        sync = self._clock_sync
+        neighbours: dict[str, Any] = {}
+        with self._lock:
+            for j, nb in self._nb.items():
+                ages = np.array(nb.ages)
+                nb.ages.clear()
+                est = None if sync is None else sync.estimate(j)
+                neighbours[j] = {
+                    "age_ms": None if ages.size == 0 else round(float(ages.mean()) * 1e3, 3),
+                    "age_max_ms": None if ages.size == 0 else round(float(ages.max()) * 1e3, 3),
+                    "latency_ms": percentiles_ms(nb.latency.values()),
+                    "offset_ms": None if est is None else est.offset_ns / 1e6,
+                    "rtt_ms": None if est is None else 2.0 * est.delay_ns / 1e6,
+                    "states": nb.states,
+                }
+        return {
+            "id": self.robot_id,
+            "t_ns": self.clock_ns(),
+            "seq": seq,
+            "rate_hz": self.cfg.fleet.rate_hz,
+            "window_s": TIMING_WINDOW_S,
+            "loop": {
+                "loops": st.loops,
+                "overruns": st.overruns,
+                "period_ms": percentiles_ms(periods, mean=True),
+                "jitter_ms": percentiles_ms(np.abs(periods - nominal)),
+            },
+            "neighbours": neighbours,
+            "drops": self.drops(),
+            "safety": {
+                "driving": not st.stopped,
+                "reason": st.stop_reason,
+                "stops": st.safety_stops,
+                "reasons": dict(st.reasons),
+                "actions": dict(st.actions),
+            },
+            **extra,
+        }
+
+
+class _Loop:
+    """One run of the control loop; its state lives here rather than in locals."""
+
+    def __init__(
+        self, agent: Agent, motor: MotorBoard, poller: UwbPoller, bus: Bus, info: Any
     ) -> None:
-        p = self.cfg
-        controller = ConsensusController(
+        self.a = agent
+        self.motor = motor
+        self.poller = poller
+        self.bus = bus
+        self.geometry = OmniGeometry(info.wheel_radius_m, info.base_radius_m)
+        self.wheel_limit = WHEEL_LIMIT_FRACTION * MAX_LINEAR_SPEED_MPS / info.wheel_radius_m
+        self.rad_per_tick = 2.0 * math.pi / info.ticks_per_rev
+        cfg, sf = agent.cfg, agent.safety
+        self.controller = ConsensusController(
             ControllerParams(
-                k1=p.gains.k1,
-                k2=p.gains.k2,
-                offset=self.offset,
-                period_s=self.period_s,
-                self_delay=p.fleet.self_delay,
-                max_speed=MAX_SPEED_MPS,
-                max_accel=MAX_ACCEL_MPS2,
-                max_age_s=self.stale_s,
-                history_s=max(1.0, 2 * self.stale_s),
+                k1=cfg.gains.k1,
+                k2=cfg.gains.k2,
+                offset=agent.offset,
+                period_s=agent.period_s,
+                self_delay=cfg.fleet.self_delay,
+                max_speed=sf.max_speed,
+                max_accel=sf.max_accel,
+                max_age_s=sf.neighbour_stale_s,
+                history_s=max(1.0, 2 * sf.neighbour_stale_s),
             ),
-            self.links,
+            agent.links,
         )
-        estimator = PlanarEstimator()
-        rad_per_tick = 2.0 * math.pi / ticks_per_rev
-        last_enc: Received[EncoderReport] | None = None
-        last_reading: Reading | None = None
-        last_fix: tuple[float, float] | None = None
-        seq = 0
+        self.estimator = PlanarEstimator()
+        self.heading = 0.0
+        self.last_enc: Received[EncoderReport] | None = None
+        self.last_reading: Reading | None = None
+        self.last_fix: tuple[float, float] | None = None
+        self.reconnects = motor.reconnects
+        self.motor_lost = False
+        self.armed = False  # start_together: every robot was seen ready once
+        self.seq = 0
+        self.diag_seq = 0
+
+    def run(self, stop: threading.Event, duration_s: float | None) -> bool:
+        """Loop until ``stop`` (returns False) or the end of ``duration_s`` (True)."""
+        a = self.a
         start = time.monotonic()
         deadline = None if duration_s is None else start + duration_s
         next_t = start
+        next_diag = start + DIAG_PERIOD_S
+        last_start: float | None = None
         while not stop.is_set():
             now = time.monotonic()
             if deadline is not None and now >= deadline:
-                break
-            # sense: encoders -> world velocity (heading 0)
-            enc = motor.encoder
-            if enc is not None and enc is not last_enc:
-                if last_enc is not None and enc.board_time_us > last_enc.board_time_us:
-                    dt = (enc.board_time_us - last_enc.board_time_us) / 1e6
-                    wheels = [
-                        _wrap_i32(a - b) * rad_per_tick / dt
-                        for a, b in zip(enc.message.ticks, last_enc.message.ticks, strict=True)
-                    ]
-                    vel, _omega = wheels_to_world(wheels, 0.0, geometry)
-                    if estimator.initialized:
-                        estimator.update_velocity(enc.host_ns / 1e9, vel)
-                    self.stats.encoder_reports += 1
-                last_enc = enc
-            reading = poller.latest()
-            if reading is not None and reading is not last_reading:
-                last_reading = reading
-                pos = reading.position
-                if pos is not None and (pos.x_m, pos.y_m) != last_fix:
-                    last_fix = (pos.x_m, pos.y_m)
-                    if estimator.update_uwb(reading.t_ns / 1e9, last_fix):
-                        self.stats.uwb_fixes += 1
-                    else:
-                        self.stats.uwb_rejected += 1
-            # estimate and publish
-            reason = ""
-            if not estimator.initialized:
-                reason = "no_position"
-            else:
-                est = estimator.estimate(now)
-                seq += 1
-                bus.publish_state(
-                    State(
-                        self.robot_id,
-                        seq,
-                        time.time_ns(),
-                        (float(est.x[0]), float(est.x[1])),
-                        (float(est.v[0]), float(est.v[1])),
-                    )
-                )
-                self.stats.published += 1
-                if last_reading is None or now - last_reading.t_ns / 1e9 > self.uwb_stale_s:
-                    reason = "uwb_stale"
-            neighbours = self._neighbours()
-            if not reason:
-                for j in self.links:
-                    s = neighbours.get(j)
-                    if s is None or now - s.t > self.stale_s:
-                        reason = f"neighbour_stale:{j}"
-                        break
-            # control and actuate
-            if reason:
-                if not self.stats.stopped:
-                    self.stats.safety_stops += 1
-                    key = reason.split(":", 1)[0]
-                    self.stats.reasons[key] = self.stats.reasons.get(key, 0) + 1
-                    log.warning("%s: stopping: %s", self.robot_id, reason)
-                self.stats.stopped = True
-                self.stats.stop_reason = reason
-                controller.reset()
-                motor.set_wheel_speeds(0.0, 0.0, 0.0)
-            else:
-                if self.stats.stopped:
-                    log.info("%s: driving", self.robot_id)
-                self.stats.stopped = False
-                self.stats.stop_reason = ""
-                out = controller.step(now, est.x, est.v, neighbours)
-                wheels_cmd = limit_wheel_speeds(
-                    world_to_wheels(out.v_cmd, 0.0, 0.0, geometry), wheel_limit
-                )
-                motor.set_wheel_speeds(*(float(w) for w in wheels_cmd))
-            self.stats.loops += 1
+                return True
+            if last_start is not None:
+                with a._lock:
+                    a._periods.add(now - last_start)
+            last_start = now
+            self.step(now)
+            a.stats.loops += 1
+            if now >= next_diag:
+                next_diag += DIAG_PERIOD_S
+                self.publish_diag(now)
             # monotonic schedule: a missed deadline is counted and skipped, not caught up
-            next_t += self.period_s
+            next_t += a.period_s
             now = time.monotonic()
             if next_t <= now:
-                self.stats.overruns += 1
+                a.stats.overruns += 1
                 next_t = now
             stop.wait(next_t - now)
+        return False
+
+    # -- one step --------------------------------------------------------------------------
+
+    def sense(self) -> None:
+        a, enc = self.a, self.motor.encoder
+        if enc is not None and enc is not self.last_enc:
+            last = self.last_enc
+            if last is not None and enc.board_time_us > last.board_time_us:
+                dt = (enc.board_time_us - last.board_time_us) / 1e6
+                wheels = [
+                    _wrap_i32(x - y) * self.rad_per_tick / dt
+                    for x, y in zip(enc.message.ticks, last.message.ticks, strict=True)
+                ]
+                vel, omega = wheels_to_world(wheels, self.heading, self.geometry)
+                self.heading = _wrap_angle(self.heading + float(omega) * dt)
+                if self.estimator.initialized:
+                    self.estimator.update_velocity(enc.host_ns / 1e9, vel)
+                a.stats.encoder_reports += 1
+            self.last_enc = enc
+        reading = self.poller.latest()
+        if reading is not None and reading is not self.last_reading:
+            self.last_reading = reading
+            pos = reading.position
+            if pos is not None and (pos.x_m, pos.y_m) != self.last_fix:
+                self.last_fix = (pos.x_m, pos.y_m)
+                if self.estimator.update_uwb(reading.t_ns / 1e9, self.last_fix):
+                    a.stats.uwb_fixes += 1
+                else:
+                    a.stats.uwb_rejected += 1
+
+    def motor_reason(self, now: float) -> str:
+        motor = self.motor
+        if motor.reconnects != self.reconnects and motor.connected:
+            # A replugged board starts with its defaults: configure it again.
+            try:
+                motor.configure(WATCHDOG_MS, max(1, min(1000, round(self.a.cfg.fleet.rate_hz))))
+                self.reconnects = motor.reconnects
+                self.a.stats.reconfigures += 1
+                self.motor_lost = False
+            except FirmwareError as exc:
+                log.warning("%s: configuring the new board failed: %s", self.a.robot_id, exc)
+                return MOTOR_LOST
+        if self.motor_lost or not motor.connected:
+            return MOTOR_LOST
+        status = motor.status
+        if status is not None and status.message.estopped:
+            return ESTOP
+        enc = self.last_enc
+        if enc is None or now - enc.host_ns / 1e9 > self.a.safety.motor_stale_s:
+            return MOTOR_STALE
+        return ""
+
+    def step(self, now: float) -> None:
+        a, sf = self.a, self.a.safety
+        self.sense()
+        reason = self.motor_reason(now)
+        est = None if not self.estimator.initialized else self.estimator.estimate(now)
+        seen = a._snapshot()
+        neighbours, nb_reason = a._neighbours(seen)
+        if not reason:
+            if est is None:
+                reason = NO_POSITION
+            elif self.last_reading is None or now - self.last_reading.t_ns / 1e9 > sf.uwb_stale_s:
+                reason = UWB_STALE
+            elif nb_reason:
+                reason = nb_reason
+            else:
+                for j in a.links:
+                    s = neighbours.get(j)
+                    if s is None or now - s.t > sf.neighbour_stale_s:
+                        reason = f"{NEIGHBOUR_STALE}:{j}"
+                        break
+        if est is not None:
+            self.seq += 1
+            self.bus.publish_state(
+                State(
+                    a.robot_id,
+                    self.seq,
+                    # the estimate's own time, on the wall clock (not the moment of sending)
+                    round(now * 1e9) + a._wall_minus_mono_ns,
+                    (float(est.x[0]), float(est.x[1])),
+                    (float(est.v[0]), float(est.v[1])),
+                    ready=not reason,
+                )
+            )
+            a.stats.published += 1
+        if not reason and not self.armed:
+            reason = self.fleet_reason(now, seen)
+        if reason or est is None:
+            self.hold(reason or NO_POSITION)
+            return
+        with a._lock:
+            for j, s in neighbours.items():
+                a._nb[j].ages.append(now - s.t)
+        if a.stats.stopped:
+            log.info("%s: driving", a.robot_id)
+        a.stats.stopped = False
+        a.stats.stop_reason = ""
+        out = self.controller.step(now, est.x, est.v, neighbours)
+        others = [
+            np.array(g.state.pos) + np.array(g.state.vel) * (now - g.rx_mono)
+            for rid, g in seen.items()
+            if rid != a.robot_id and now - g.rx_mono <= sf.neighbour_stale_s
+        ]
+        guarded = guard_velocity(out.v_cmd, est.x, a.fence, others, sf.min_separation, sf.max_accel)
+        if guarded.actions:
+            for action in guarded.actions:
+                a.stats.actions[action] = a.stats.actions.get(action, 0) + 1
+            # The command actually sent is the controller's state from here on.
+            self.controller.v_cmd = guarded.v.copy()
+        omega = max(-MAX_OMEGA, min(MAX_OMEGA, -K_HEADING * self.heading))
+        wheels = limit_wheel_speeds(
+            world_to_wheels(guarded.v, self.heading, omega, self.geometry), self.wheel_limit
+        )
+        self.send(*(float(w) for w in wheels))
+
+    def fleet_reason(self, now: float, seen: dict[str, _Seen]) -> str:
+        """``start_together``: the first robot (config order) not yet seen ready, or ""
+        (and the robot is armed for the rest of the run)."""
+        a = self.a
+        if a.safety.start_together:
+            for rid in a.cfg.robot_ids:
+                if rid == a.robot_id:
+                    continue
+                got = seen.get(rid)
+                stale = got is None or now - got.rx_mono > a.safety.neighbour_stale_s
+                if stale or got is None or not got.state.ready:
+                    return f"{WAITING_FOR_FLEET}:{rid}"
+        self.armed = True
+        log.info("%s: the fleet is ready", a.robot_id)
+        return ""
+
+    def hold(self, reason: str) -> None:
+        a = self.a
+        if not a.stats.stopped:
+            a.stats.safety_stops += 1
+            key = reason.split(":", 1)[0]
+            a.stats.reasons[key] = a.stats.reasons.get(key, 0) + 1
+            log.warning("%s: holding: %s", a.robot_id, reason)
+        a.stats.stopped = True
+        a.stats.stop_reason = reason
+        self.controller.reset()
+        self.send(0.0, 0.0, 0.0)
+
+    def send(self, w0: float, w1: float, w2: float) -> None:
+        try:
+            self.motor.set_wheel_speeds(w0, w1, w2)
+            self.motor_lost = False
+        except DeviceError as exc:
+            if not self.motor_lost:
+                log.warning("%s: motor link lost: %s", self.a.robot_id, exc)
+            self.motor_lost = True
+            self.a.stats.motor_errors += 1
+
+    def publish_diag(self, now: float) -> None:
+        self.diag_seq += 1
+        enc, reading = self.last_enc, self.last_reading
+        extra = {
+            "heading_rad": round(self.heading, 5),
+            "uwb": {
+                "fixes": self.a.stats.uwb_fixes,
+                "rejected": self.a.stats.uwb_rejected,
+                "age_ms": None if reading is None else round((now - reading.t_ns / 1e9) * 1e3, 2),
+            },
+            "motor": {
+                "reconnects": self.motor.reconnects,
+                "errors": self.a.stats.motor_errors,
+                "age_ms": None if enc is None else round((now - enc.host_ns / 1e9) * 1e3, 2),
+            },
+        }
+        try:
+            self.bus.publish_diag(encode_diag(self.a.diag(now, self.diag_seq, extra)))
+        except zenoh.ZError as exc:
+            log.warning("%s: diag not published: %s", self.a.robot_id, exc)
+

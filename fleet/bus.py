@@ -36,6 +36,7 @@ from typing import Any, Self
 import zenoh
 
 from fleet.config import ZenohSection
+from fleet.diag import decode_diag
 from fleet.messages import (
     PingQuery,
     PingReply,
@@ -46,6 +47,7 @@ from fleet.messages import (
     decode_ping_query,
     decode_ping_reply,
     decode_state,
+    diag_key,
     encode_ping_query,
     encode_ping_reply,
     encode_state,
@@ -69,10 +71,13 @@ KEY_MISMATCH = "key_mismatch"
 """Drop counter: a well-formed State whose ``id`` is not the robot of its key."""
 NOT_A_STATE_KEY = "not_a_state_key"
 """Drop counter: a sample on a key that is not ``<prefix>/<id>/state``."""
+BAD_DIAG = "bad_diag"
+"""Drop counter: a diag sample that is not a msgpack map with an ``id``."""
 CALLBACK_ERROR = "callback_error"
 """Drop counter: the user's callback raised (logged, not propagated to Zenoh)."""
 
 StateCallback = Callable[[State], object]
+DiagCallback = Callable[[str, dict[str, Any]], object]
 AliveCallback = Callable[[str, bool], object]
 
 
@@ -133,13 +138,26 @@ class Bus:
     :meth:`subscribe_states` and :meth:`subscribe_alive` run on Zenoh threads.
     """
 
-    def __init__(self, prefix: str, robot_id: str, config: zenoh.Config) -> None:
+    def __init__(
+        self,
+        prefix: str,
+        robot_id: str | None,
+        config: zenoh.Config,
+        *,
+        clock: Callable[[], int] = time.time_ns,
+    ) -> None:
         self.prefix = prefix
+        # The wall clock (ns) that stamps ping exchanges: the agent's own clock, which
+        # on a robot without NTP is off from its neighbours' by an offset ping measures.
+        self.clock = clock
         self.robot_id = robot_id
-        self._state_key = state_key(prefix, robot_id)  # checks robot_id
+        # robot_id None: a tool's session (demo, monitor, ping) that publishes no State,
+        # answers no ping and holds no liveliness token, so no agent counts it as a robot.
+        self._state_key = None if robot_id is None else state_key(prefix, robot_id)
         self._config = config
         self._session: zenoh.Session | None = None
         self._publisher: zenoh.Publisher | None = None
+        self._diag_publisher: zenoh.Publisher | None = None
         self._declared: list[Any] = []  # subscribers, queryables, tokens, for close()
         self._lock = threading.Lock()
         self._drops: dict[str, int] = {}
@@ -154,8 +172,11 @@ class Bus:
             raise RuntimeError("bus already open")
         session = zenoh.open(self._config)
         self._session = session
+        if self.robot_id is None or self._state_key is None:
+            return self
         try:
             self._publisher = session.declare_publisher(self._state_key)
+            self._diag_publisher = session.declare_publisher(diag_key(self.prefix, self.robot_id))
             self._declared.append(
                 session.declare_queryable(ping_key(self.prefix, self.robot_id), self._on_ping)
             )
@@ -173,8 +194,9 @@ class Bus:
         if session is None:
             return
         publisher, self._publisher = self._publisher, None
+        diag, self._diag_publisher = self._diag_publisher, None
         declared, self._declared = self._declared, []
-        for entity in [*reversed(declared), publisher]:
+        for entity in [*reversed(declared), publisher, diag]:
             if entity is not None:
                 try:
                     entity.undeclare()
@@ -261,6 +283,34 @@ class Bus:
 
         self._declared.append(session.declare_subscriber(f"{self.prefix}/*/state", on_sample))
 
+    def publish_diag(self, payload: bytes) -> None:
+        """Publish this robot's diagnostics (an encoded :mod:`fleet.diag` map)."""
+        if self._diag_publisher is None:
+            raise RuntimeError("bus not open")
+        self._diag_publisher.put(payload)
+
+    def subscribe_diag(self, callback: DiagCallback) -> None:
+        """Call ``callback(robot_id, diag)`` for every decodable diag on
+        ``<prefix>/*/diag`` (others are dropped and counted as ``bad_diag``)."""
+        session = self._open_session()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            found = robot_of_key(self.prefix, str(sample.key_expr))
+            if found is None or found[1] != "diag" or sample.kind != zenoh.SampleKind.PUT:
+                return
+            try:
+                diag = decode_diag(sample.payload.to_bytes())
+            except ValueError:
+                self._count(self._drops, BAD_DIAG)
+                return
+            try:
+                callback(found[0], diag)
+            except Exception:
+                log.exception("diag callback failed")
+                self._count(self._drops, CALLBACK_ERROR)
+
+        self._declared.append(session.declare_subscriber(f"{self.prefix}/*/diag", on_sample))
+
     def drops(self) -> dict[str, int]:
         """A copy of the State drop counters: reason -> count (absent = 0)."""
         with self._lock:
@@ -284,7 +334,7 @@ class Bus:
     # -- ping --------------------------------------------------------------------------
 
     def _on_ping(self, query: zenoh.Query) -> None:
-        t2 = time.time_ns()
+        t2 = self.clock()
         payload = query.payload
         try:
             if payload is None:
@@ -294,7 +344,7 @@ class Bus:
             self._count(self._ping_drops, str(err.reason))
             query.reply_err(str(err))
             return
-        reply = encode_ping_reply(PingReply(asked.t1_ns, t2, time.time_ns()))
+        reply = encode_ping_reply(PingReply(asked.t1_ns, t2, self.clock()))
         query.reply(query.key_expr, reply)
 
     def ping(self, peer_id: str, timeout_s: float = 1.0) -> tuple[float, float] | None:
@@ -307,10 +357,10 @@ class Bus:
         session = self._open_session()
         done = threading.Event()
         result: list[tuple[float, float]] = []
-        t1 = time.time_ns()
+        t1 = self.clock()
 
         def on_reply(reply: zenoh.Reply) -> None:
-            t4 = time.time_ns()
+            t4 = self.clock()
             sample = reply.ok
             if sample is None or done.is_set():
                 return

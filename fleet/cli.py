@@ -178,6 +178,12 @@ def build_parser() -> argparse.ArgumentParser:
         "devices exist",
     )
     em.add_argument(
+        "--truth",
+        metavar="FILE",
+        help="write the robots' true poses and velocities here, 20 lines a second "
+        "(JSON lines: t_ns, world_s, robots {id: [x, y, theta, vx, vy]})",
+    )
+    em.add_argument(
         "--seed",
         type=_non_negative_int,
         default=0,
@@ -205,9 +211,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run robot ID's agent: read its motor board's encoders and its UWB "
         "tag, publish its State, run the consensus controller on its in-neighbours' "
         "States and drive the wheels, until Ctrl-C (SIGINT) or SIGTERM, or for "
-        "--duration seconds. Stopping is the normal end: the wheels are zeroed and "
-        "exit is 0. The robot is held still while a neighbour's data or the UWB fix "
-        "is stale.",
+        "--duration seconds. Ctrl-C and SIGTERM engage the board's e-stop; the end of "
+        "--duration only zeroes the wheels; both exit 0. The robot is held still while "
+        "a neighbour's data, its clock offset, the UWB fix or the motor link is missing "
+        "or stale, and its velocity is capped near the walls ([safety] room) and near "
+        "other robots ([safety] min_separation).",
     )
     ag.add_argument("--config", "-C", required=True, metavar="F", help="fleet.toml (see examples/)")
     ag.add_argument("--robot", required=True, metavar="ID", help="this robot's id")
@@ -236,12 +244,82 @@ def build_parser() -> argparse.ArgumentParser:
         help="disable Zenoh's multicast scouting (then only --connect/--listen are used)",
     )
     ag.add_argument(
+        "--no-gossip-scouting",
+        action="store_true",
+        help="disable Zenoh's gossip scouting, so peers learn no endpoints from each other "
+        "(needed when links go through netem proxies)",
+    )
+    ag.add_argument(
+        "-c",
+        "--zenoh-config",
+        metavar="FILE",
+        help="a Zenoh config file (json5), under the [zenoh] section and the flags above "
+        "(Zenoh's own tools call this -c/--config; --config here is the fleet.toml)",
+    )
+    ag.add_argument(
+        "--release-estop",
+        action="store_true",
+        help="release the board's e-stop if it is engaged at start (it stays engaged after "
+        "Ctrl-C or a crash, so that only an operator lets the robot move again)",
+    )
+    ag.add_argument(
+        "--clock-offset-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="add MS to this agent's wall clock, as on a robot without NTP (for tests of "
+        "the clock-offset estimation on one host)",
+    )
+    ag.add_argument(
         "--duration",
         type=_positive(float),
         metavar="SECONDS",
         help="stop after this many wall-clock seconds (default: run until Ctrl-C)",
     )
     ag.set_defaults(func=cmd_agent)
+
+    dm = sub.add_parser(
+        "demo",
+        help="the main job: a whole fleet on emulated hardware, live view, summary, plot",
+        description="Start the hardware emulator, a netem proxy per linked pair of robots "
+        "(the config's link delays, made real on loopback TCP) and one `fleet agent` "
+        "process per robot over Zenoh on loopback; show each robot live; at the end (or "
+        "Ctrl-C) stop everything, judge the formation on the emulator's ground truth and "
+        "write summary.json, plot.png, endpoints.json (as soon as the agents are up), "
+        "netem.json (for python -m sim_hw.netem_control) and the logs into --out. "
+        "Default: the paper's physical experiment (four robots). Exit 3 when the fleet "
+        "did not converge (formation error >= 5 cm or velocity spread >= 2 cm/s).",
+    )
+    which = dm.add_mutually_exclusive_group()
+    which.add_argument("--config", "-C", metavar="F", help="fleet.toml to run (default: "
+                       "examples/paper_physical.toml, embedded)")
+    which.add_argument(
+        "--robots",
+        type=_positive(int),
+        metavar="N",
+        help="N robots on a bidirectional ring, formation offsets on a circle, "
+        "scattered starts (seeded by --seed)",
+    )
+    dm.add_argument(
+        "--delay",
+        type=_non_negative,
+        default=0.05,
+        metavar="S",
+        help="with --robots: the delay of every link (s, default 0.05)",
+    )
+    dm.add_argument(
+        "--duration",
+        type=_positive(float),
+        default=30.0,
+        metavar="SECONDS",
+        help="how long to run once every agent is up (default 30)",
+    )
+    dm.add_argument("--out", metavar="DIR", help="the run's directory (default runs/<date-time>)")
+    dm.add_argument(
+        "--seed", type=_non_negative_int, default=0, metavar="N", help="noise seed (default 0)"
+    )
+    dm.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    dm.set_defaults(func=cmd_demo)
     return parser
 
 
@@ -397,6 +475,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
 
     # DESIGN.md: fleet imports sim_hw only where the CLI launches the emulator.
     from sim_hw.emulator import EmulatedRobot, FleetEmulator, shift_into_room
+    from sim_hw.truth_log import TruthLog
     from sim_hw.world import WorldConfig
 
     cfg = _load(args)
@@ -443,11 +522,19 @@ def cmd_emulate(args: argparse.Namespace) -> int:
             raise _StopSignal(signum)
 
     previous: dict[signal.Signals, Any] = {}
+    truth: TruthLog | None = None
     try:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
         try:
             emu.start()
+            if args.truth:
+                try:
+                    truth = TruthLog(emu.world, [r.id for r in robots], args.truth).start()
+                except OSError as exc:
+                    raise FleetError(
+                        f"--truth {args.truth}: cannot write: {exc.strerror or exc}"
+                    ) from None
             devices = emu.devices()
             # The table first: a script that waits for the JSON may signal at once, and
             # the paths must have been shown by then.
@@ -466,6 +553,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
                 time.sleep(left)
         finally:
             stopping = True
+            if truth is not None:
+                truth.stop()
             emu.stop()
     except _StopSignal:
         # The signal landed outside the inner try (while the handlers were being set, or
@@ -501,10 +590,22 @@ def cmd_agent(args: argparse.Namespace) -> int:
             connect=args.connect,
             listen=args.listen,
             multicast_scouting=False if args.no_multicast_scouting else None,
+            gossip_scouting=False if args.no_gossip_scouting else None,
+            config_file=args.zenoh_config,
         )
     except zenoh.ZError as exc:
         raise FleetError(f"bad Zenoh settings: {exc}") from None
-    agent = Agent(cfg, args.robot, motor_url=args.motor, uwb_url=args.uwb, zenoh=zconf)
+    if not math.isfinite(args.clock_offset_ms):
+        raise FleetError(f"--clock-offset-ms {args.clock_offset_ms}: give a finite number")
+    agent = Agent(
+        cfg,
+        args.robot,
+        motor_url=args.motor,
+        uwb_url=args.uwb,
+        zenoh=zconf,
+        clock_offset_ns=round(args.clock_offset_ms * 1e6),
+        release_estop=args.release_estop,
+    )
 
     # A signal only sets the event: the loop sees it within one period and the agent's
     # own cleanup (wheels zeroed, devices and session closed) runs undisturbed.
@@ -527,10 +628,48 @@ def cmd_agent(args: argparse.Namespace) -> int:
     st = agent.stats
     print(
         f"fleet agent {args.robot}: stopped after {st.loops} loops, {st.overruns} overruns, "
-        f"{st.safety_stops} safety stops, {st.published} states published",
+        f"{st.safety_stops} safety stops, {st.published} states published"
+        + (", e-stop engaged" if st.estop_engaged else ""),
         file=sys.stderr,
     )
     return EXIT_OK
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import datetime
+    from importlib import resources
+
+    from fleet.config import parse_config
+    from fleet.demo import run_demo
+    from fleet.formation import ring_config
+
+    if args.robots is not None:
+        try:
+            cfg = ring_config(args.robots, seed=args.seed, delay_s=args.delay)
+        except ValueError as exc:
+            raise ConfigError("--robots", "", str(exc)) from None
+        source = f"ring of {args.robots}"
+    elif args.config is not None:
+        cfg = _load(args)
+        source = Path(args.config).name
+    else:
+        text = (resources.files("fleet") / "examples" / "paper_physical.toml").read_text()
+        cfg = parse_config(text, "paper_physical.toml (embedded)")
+        source = "paper_physical.toml"
+    if args.out is not None:
+        run_dir = Path(args.out)
+    else:
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        run_dir = Path("runs") / stamp
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FleetError(f"--out {run_dir}: exists and is not a directory; give a directory")
+    summary = run_demo(cfg, run_dir=run_dir, duration_s=args.duration, seed=args.seed,
+                       source=source)
+    if args.json:
+        print(json.dumps(summary))
+    if summary["interrupted"]:
+        return 130
+    return EXIT_OK if summary["converged"] else EXIT_UNSTABLE
 
 
 def _render_devices(emu: FleetEmulator, robots: Sequence[Robot], out: Console) -> None:

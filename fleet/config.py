@@ -63,6 +63,7 @@ __all__ = [
     "Gains",
     "Link",
     "Robot",
+    "SafetySection",
     "UwbSection",
     "ZenohSection",
     "config_from_dict",
@@ -320,6 +321,43 @@ class ZenohSection(BaseModel):
         return value
 
 
+class SafetySection(BaseModel):
+    """``[safety]``: the agent's limits and its stop conditions (all on by default).
+
+    ``room`` is the geofence ``[[x_min, y_min], [x_max, y_max]]`` (m); left out, it is the
+    anchors' footprint. A robot's centre is kept ``fence_margin`` inside it and centres
+    ``min_separation`` apart: the velocity towards a wall or another robot is capped so the
+    robot can still brake to zero at ``max_accel`` before reaching the limit.
+    ``start_together``: a robot first moves only once every robot of the fleet reports
+    itself ready, so that no robot builds up a velocity the held ones do not balance
+    (which would leave the whole formation drifting).
+    """
+
+    model_config = _MODEL_CONFIG
+
+    max_speed: Annotated[Number, Field(gt=0, le=1.2)] = 0.5
+    max_accel: Positive = 1.0
+    neighbour_stale_s: Positive = 0.5
+    uwb_stale_s: Positive = 1.0
+    motor_stale_s: Positive = 0.5
+    min_separation: NonNegative = 0.3
+    fence_margin: NonNegative = 0.25
+    room: tuple[Vec2, Vec2] | None = None
+    start_together: Annotated[bool, Strict()] = True
+
+    @field_validator("room")
+    @classmethod
+    def _room_ok(cls, value: tuple[Vec2, Vec2] | None) -> tuple[Vec2, Vec2] | None:
+        if value is not None:
+            (x0, y0), (x1, y1) = value
+            if not (x0 < x1 and y0 < y1):
+                raise _fail(
+                    f"room {_show(value)} is empty; write [[x_min, y_min], [x_max, y_max]] "
+                    "with x_min < x_max and y_min < y_max"
+                )
+        return value
+
+
 @dataclass(frozen=True, slots=True)
 class DirectedLink:
     """One directed link after ``both_ways`` expansion: ``target`` uses ``source``'s state."""
@@ -347,6 +385,7 @@ class FleetConfig(BaseModel):
     links: tuple[Link, ...] = ()
     uwb: UwbSection = Field(default_factory=UwbSection)
     zenoh: ZenohSection = Field(default_factory=ZenohSection)
+    safety: SafetySection = Field(default_factory=SafetySection)
 
     @field_validator("robots")
     @classmethod
@@ -401,6 +440,16 @@ class FleetConfig(BaseModel):
                     )
                 seen[pair] = origin
         return self
+
+    @property
+    def room(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The geofence: ``safety.room``, or the anchors' footprint when not given."""
+        if self.safety.room is not None:
+            (x0, y0), (x1, y1) = self.safety.room
+            return (x0, y0), (x1, y1)
+        xs = [a.pos[0] for a in self.uwb.anchors]
+        ys = [a.pos[1] for a in self.uwb.anchors]
+        return (min(xs), min(ys)), (max(xs), max(ys))
 
     @property
     def robot_ids(self) -> tuple[str, ...]:
@@ -754,4 +803,14 @@ def to_toml(cfg: FleetConfig) -> str:
         f"connect = {_toml_strs(z.connect)}",
         f"listen = {_toml_strs(z.listen)}",
     ]
+    sf = cfg.safety
+    lines += ["", "[safety]"]
+    lines += [
+        f"{name} = {_toml_float(getattr(sf, name))}"
+        for name in SafetySection.model_fields
+        if name not in ("room", "start_together")
+    ]
+    lines.append(f"start_together = {'true' if sf.start_together else 'false'}")
+    if sf.room is not None:
+        lines.append(f"room = [{_toml_floats(sf.room[0])}, {_toml_floats(sf.room[1])}]")
     return "\n".join(lines) + "\n"

@@ -139,6 +139,9 @@ class State:
     t_ns: int  # sender's clock, ns since the Unix epoch
     pos: tuple[float, float]  # m
     vel: tuple[float, float]  # m/s
+    # Optional on the wire (absent = True): the sender could drive, nothing of its own
+    # holds it. Agents start moving together once every robot of the fleet is ready.
+    ready: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,6 +181,7 @@ def encode_state(state: State) -> bytes:
             "t_ns": state.t_ns,
             "pos": [float(x), float(y)],
             "vel": [float(vx), float(vy)],
+            "ready": bool(state.ready),
         }
     )
     return packed
@@ -216,6 +220,7 @@ class _StateWire(BaseModel):
     t_ns: _Count
     pos: _Vec2
     vel: _Vec2
+    ready: Annotated[bool, Strict()] = True
 
 
 class _PingQueryWire(BaseModel):
@@ -287,6 +292,7 @@ def decode_state(data: bytes | bytearray | memoryview, known_ids: Set[str] | Non
         t_ns=m.t_ns,
         pos=(float(m.pos[0]), float(m.pos[1])),
         vel=(float(m.vel[0]), float(m.vel[1])),
+        ready=m.ready,
     )
 
 

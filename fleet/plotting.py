@@ -14,9 +14,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
+    from fleet.formation import Trajectories
     from fleet.simulate import SimResult
 
-__all__ = ["plot_run"]
+__all__ = ["plot_demo", "plot_run"]
 
 FloatArray = NDArray[np.float64]
 
@@ -107,5 +108,79 @@ def plot_run(result: SimResult, path: str | os.PathLike[str], title: str | None 
             + (f", {runs} runs" if runs > 1 else "")
             + (f", sampled at {result.sampled_rate_hz:g} Hz" if result.sampled_rate_hz else "")
         )
+    fig.suptitle(title)
+    fig.savefig(os.fspath(path), format="png", dpi=100)
+
+
+def plot_demo(
+    traj: Trajectories,
+    offsets: FloatArray,
+    room: tuple[tuple[float, float], tuple[float, float]],
+    path: str | os.PathLike[str],
+    *,
+    title: str,
+    model: tuple[FloatArray, FloatArray] | None = None,
+) -> None:
+    """A demo run: the paths in the room (start o, end x, the formation's final shape
+    dashed) beside x(t), y(t), v_x(t), v_y(t); the model's positions dashed if given."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
+
+    fig = Figure(figsize=(15, 7.2), layout="constrained")
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(2, 3)
+    room_ax = fig.add_subplot(grid[:, 0])
+    ax = {
+        ("x", 0): fig.add_subplot(grid[0, 1]),
+        ("x", 1): fig.add_subplot(grid[0, 2]),
+    }
+    ax[("v", 0)] = fig.add_subplot(grid[1, 1], sharex=ax[("x", 0)])
+    ax[("v", 1)] = fig.add_subplot(grid[1, 2], sharex=ax[("x", 1)])
+    n = len(traj.ids)
+    colors = _colors(n)
+    (x0, y0), (x1, y1) = room
+    room_ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5, color="0.3"))
+    t0 = traj.start_time()
+    t_rel = traj.t - (t0 if t0 is not None else (traj.t[0] if len(traj) else 0.0))
+    for i, rid in enumerate(traj.ids[:_MAX_LINES]):
+        c = colors[i]
+        if len(traj):
+            p = traj.pos[:, i]
+            room_ax.plot(p[:, 0], p[:, 1], color=c, lw=1.0, label=rid if i < _MAX_LEGEND else None)
+            room_ax.plot(*p[0], "o", color=c, ms=5)
+            room_ax.plot(*p[-1], "x", color=c, ms=7)
+            for a in (0, 1):
+                ax[("x", a)].plot(t_rel, p[:, a], color=c, lw=1.0, label=rid)
+                ax[("v", a)].plot(t_rel, traj.vel[:, i, a], color=c, lw=1.0)
+        if model is not None:
+            t_m, pos_m = model
+            for a in (0, 1):
+                ax[("x", a)].plot(
+                    t_m - (t0 if t0 is not None else t_m[0]), pos_m[:, i, a],
+                    color=c, lw=1.0, ls="--", alpha=0.8,
+                )
+    if len(traj):
+        final = traj.pos[-1] - offsets
+        centre = final.mean(axis=0)
+        shape = np.vstack([offsets + centre, (offsets + centre)[:1]])
+        room_ax.plot(shape[:, 0], shape[:, 1], ls=":", color="0.5", lw=1.0, label="formation")
+    room_ax.set_aspect("equal")
+    room_ax.set_xlim(x0 - 0.2, x1 + 0.2)
+    room_ax.set_ylim(y0 - 0.2, y1 + 0.2)
+    room_ax.set_xlabel("x (m)")
+    room_ax.set_ylabel("y (m)")
+    room_ax.set_title("paths (o start, x end)")
+    room_ax.legend(fontsize="small", loc="upper right")
+    room_ax.grid(True, alpha=0.3)
+    for a, name in ((0, "x"), (1, "y")):
+        ax[("x", a)].set_ylabel(f"position {name} (m)")
+        ax[("x", a)].set_title(
+            f"{name} axis" + (" (dashed: fleet sim, same starts and delays)" if model else "")
+        )
+        ax[("v", a)].set_ylabel(f"velocity v_{name} (m/s)")
+        ax[("v", a)].set_xlabel("time since the first motion (s)")
+        for k in ("x", "v"):
+            ax[(k, a)].grid(True, alpha=0.3)
     fig.suptitle(title)
     fig.savefig(os.fspath(path), format="png", dpi=100)

@@ -17,6 +17,8 @@ it accepts. Bytes go through per-direction :class:`Impairment` s:
 :meth:`Proxy.cut` stops forwarding (and, with ``drop=True``, resets the live
 connections); while cut, new connections are accepted and reset at once.
 :meth:`Proxy.restore` resumes: held bytes whose time has come go out at once.
+To do all this from another process while a run goes on, :mod:`sim_hw.netem_control`
+serves a set of named proxies on a JSON-lines loopback socket, with a CLI on top.
 
 Timing: each direction of each connection has a reader thread that stamps a
 chunk's release time and a writer thread that sleeps until exactly that time (a
@@ -453,6 +455,11 @@ class Proxy:
             conns = list(self._conns)
         for conn in conns:
             conn.wake()
+
+    def impairments(self) -> tuple[Impairment, Impairment]:
+        """The current ``(forward, backward)`` impairments."""
+        with self._lock:
+            return self._forward, self._backward
 
     @property
     def is_cut(self) -> bool:

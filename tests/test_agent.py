@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -23,6 +24,7 @@ import zenoh
 from fleet.agent import Agent
 from fleet.bus import zenoh_config
 from fleet.config import FleetConfig, ZenohSection, parse_config
+from fleet.messages import WireError, decode_state
 from sim_hw.emulator import EmulatedRobot, FleetEmulator
 
 LOCALHOST = "127.0.0.1"
@@ -64,6 +66,7 @@ class _Fleet:
         self.emu = emu
         devices = emu.devices()
         ports = [f"tcp/{LOCALHOST}:{_free_port()}" for _ in cfg.robots]
+        self.ports = ports
         self.agents: dict[str, Agent] = {}
         self.stops: dict[str, threading.Event] = {}
         self.threads: dict[str, threading.Thread] = {}
@@ -207,6 +210,90 @@ def test_stale_neighbour_stops_the_robot() -> None:
         assert r2.stats.reasons.get("neighbour_stale") == 1
         print(f"r2 stopped {took:.2f} s after r1's agent was told to stop")
         assert took < 1.5  # stale limit 0.5 s + r1's shutdown
+
+
+def _hostile_payloads(prefix: str) -> list[tuple[str, bytes, str]]:
+    """(key, payload, the drop counter it must land in) for each kind of bad input.
+
+    Every decodable one claims a position 2 m away, so one accepted would move r1.
+    """
+    now = time.time_ns()
+    far = {"id": "r2", "seq": 10**9, "t_ns": now, "pos": [3.5, 4.5], "vel": [0.4, 0.4]}
+    key = f"{prefix}/r2/state"
+
+    def pack(obj: object) -> bytes:
+        return bytes(msgpack.packb(obj))
+
+    return [
+        (key, b"\xc1\xc1 not msgpack", "msgpack"),
+        (key, pack([1, 2, 3]), "not_map"),
+        (key, pack({"id": "r2", "seq": 1}), "missing_key"),
+        (key, pack({**far, "pos": ["3.5", "4.5"]}), "wrong_type"),
+        (key, pack({**far, "seq": "5"}), "wrong_type"),
+        (key, pack({**far, "ready": "yes"}), "wrong_type"),
+        (key, pack({**far, "pos": [float("nan"), 1.0]}), "non_finite"),
+        (key, pack({**far, "vel": [float("inf"), 0.0]}), "non_finite"),
+        (key, pack({**far, "seq": -1}), "out_of_range"),
+        (key, pack({**far, "id": "R2!"}), "bad_id"),
+        (f"{prefix}/zz/state", pack({**far, "id": "zz"}), "unknown_robot"),
+        (key, pack({**far, "id": "r1"}), "key_mismatch"),
+        (key, b"\x00" * 100_000, "too_large"),
+        # valid, but from before r2's run began (older stamp, lower seq): old
+        (key, pack({**far, "seq": 1, "t_ns": now - 60 * 10**9}), "old"),
+    ]
+
+
+@pytest.mark.timeout(60)
+def test_hostile_payloads_are_dropped_counted_and_do_not_move_the_robot() -> None:
+    """A stranger's session publishes every kind of bad State on the fleet's keys, 20
+    of each, and replays 20 of r2's real States as they go by. r1 counts every one
+    under its reason and keeps its place."""
+    robots = {"r1": ((0.0, 0.0), (1.5, 2.5)), "r2": ((0.6, 0.0), (2.1, 2.5))}
+    with _fleet(robots) as fleet:
+        r1 = fleet.agents["r1"]
+        assert _wait(lambda: not r1.stats.stopped, 15.0)
+        prefix = fleet.cfg.key_prefix
+        conf = _zconf(f"tcp/{LOCALHOST}:{_free_port()}", fleet.ports)
+        session = zenoh.open(conf)
+        try:
+            before_drops = r1.drops()
+            before_pos = np.array(fleet.emu.world.pose(0)[:2])
+            replayed: list[bytes] = []
+
+            def replay(sample: zenoh.Sample) -> None:
+                # Straight back: r1 has just had the original, r2's next is 20 ms away.
+                # (This session hears its own puts too: replay only r2's real States.)
+                try:
+                    state = decode_state(sample.payload.to_bytes(), {"r1", "r2"})
+                except WireError:
+                    return
+                if state.pos != (3.5, 4.5) and len(replayed) < 20:
+                    replayed.append(sample.payload.to_bytes())
+                    session.put(sample.key_expr, replayed[-1])
+
+            sub = session.declare_subscriber(f"{prefix}/r2/state", replay)
+            payloads = _hostile_payloads(prefix)
+            for _ in range(20):
+                for key, payload, _reason in payloads:
+                    session.put(key, payload)
+                time.sleep(0.02)
+            assert _wait(lambda: len(replayed) == 20, 5.0)
+            sub.undeclare()
+            time.sleep(0.5)
+            after_pos = np.array(fleet.emu.world.pose(0)[:2])
+            drops = r1.drops()
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
+        want: dict[str, int] = {"duplicate": 20}
+        for _key, _payload, reason in payloads:
+            want[reason] = want.get(reason, 0) + 20
+        got = {k: drops.get(k, 0) - before_drops.get(k, 0) for k in want}
+        print(f"drops: {got}; r1 moved {np.linalg.norm(after_pos - before_pos) * 100:.1f} cm")
+        assert got == want
+        assert r1.stats.stop_reason == ""  # still driving on r2's real States
+        # In formation from the start, r1 only answers UWB noise: a few mm. One accepted
+        # payload 2 m away would pull it at the speed limit for a period or more.
+        assert np.linalg.norm(after_pos - before_pos) < 0.03
 
 
 AGENT_CONFIG = """

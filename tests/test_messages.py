@@ -44,7 +44,9 @@ ids = st.from_regex(r"[a-z0-9_-]{1,32}", fullmatch=True)
 counts = st.integers(0, INT64_MAX)
 reals = st.floats(allow_nan=False, allow_infinity=False)
 vec2 = st.tuples(reals, reals)
-states = st.builds(State, id=ids, seq=counts, t_ns=counts, pos=vec2, vel=vec2)
+states = st.builds(
+    State, id=ids, seq=counts, t_ns=counts, pos=vec2, vel=vec2, ready=st.booleans()
+)
 
 
 def good() -> dict[str, Any]:
@@ -87,7 +89,13 @@ def test_ping_round_trip(t1: int, t2: int, t3: int) -> None:
 def test_layout_is_the_design_one() -> None:
     state = State("r1", 7, 123, (1.0, 2.0), (0.5, -0.25))
     raw = msgpack.unpackb(encode_state(state))
-    assert raw == {"id": "r1", "seq": 7, "t_ns": 123, "pos": [1.0, 2.0], "vel": [0.5, -0.25]}
+    design = {"id": "r1", "seq": 7, "t_ns": 123, "pos": [1.0, 2.0], "vel": [0.5, -0.25]}
+    # DESIGN.md's keys keep their meaning; "ready" is an added key, optional on decode.
+    assert raw == {**design, "ready": True}
+    assert decode_state(msgpack.packb(design)) == state
+    held = State("r1", 7, 123, (1.0, 2.0), (0.5, -0.25), ready=False)
+    assert msgpack.unpackb(encode_state(held))["ready"] is False
+    assert decode_state(encode_state(held)) == held
     assert msgpack.unpackb(encode_ping_query(PingQuery(5))) == {"t1_ns": 5}
     assert msgpack.unpackb(encode_ping_reply(PingReply(5, 6, 7))) == {
         "t1_ns": 5,

@@ -1,0 +1,135 @@
+"""Clock offsets to the neighbours, from ping exchanges, as NTP's clock filter does.
+
+Robots need not share a clock: each State carries its sender's ``t_ns``, and the
+receiver maps it onto its own clock by subtracting the sender-minus-receiver offset.
+One ping exchange (``Bus.ping``) gives a one-way delay and an offset whose error is at
+most half the round-trip asymmetry; queueing only ever adds delay, so among the last
+few samples the one with the smallest delay has the most trustworthy offset (NTP's
+"clock filter"). :class:`OffsetFilter` keeps that; :class:`ClockSync` runs the pings
+on a thread of its own so the control loop never waits on the network.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+__all__ = ["ClockSync", "OffsetEstimate", "OffsetFilter"]
+
+log = logging.getLogger(__name__)
+
+Pinger = Callable[[str, float], "tuple[float, float] | None"]
+
+
+@dataclass(frozen=True, slots=True)
+class OffsetEstimate:
+    offset_ns: int  # the peer's clock minus ours
+    delay_ns: float  # one-way delay of the sample it came from
+    samples: int
+
+
+class OffsetFilter:
+    """The offset of the minimum-delay sample among the last ``window`` ones."""
+
+    def __init__(self, window: int = 8) -> None:
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self._samples: deque[tuple[float, float]] = deque(maxlen=window)
+        self.total = 0
+
+    def add(self, delay_ns: float, offset_ns: float) -> None:
+        self._samples.append((delay_ns, offset_ns))
+        self.total += 1
+
+    def estimate(self) -> OffsetEstimate | None:
+        if not self._samples:
+            return None
+        delay, offset = min(self._samples)
+        return OffsetEstimate(round(offset), delay, self.total)
+
+
+class ClockSync:
+    """Ping each peer every ``interval_s`` (faster until it has ``warmup`` samples), each
+    on a thread of its own, waiting up to ``timeout_s`` for a reply.
+
+    ``pinger(peer, timeout_s)`` returns ``(delay_ns, offset_ns)`` or None (``Bus.ping``).
+    :meth:`offset_ns` is None for a peer never reached: its stamps cannot be placed on
+    our clock yet, and the agent does not use them.
+    """
+
+    def __init__(
+        self,
+        pinger: Pinger,
+        peers: Iterable[str],
+        *,
+        interval_s: float = 1.0,
+        warmup: int = 4,
+        timeout_s: float = 3.0,
+    ) -> None:
+        self._pinger = pinger
+        self.peers = tuple(peers)
+        self.interval_s = interval_s
+        self.warmup = warmup
+        self.timeout_s = timeout_s
+        self._lock = threading.Lock()
+        self._filters = {p: OffsetFilter() for p in self.peers}
+        self.failures = dict.fromkeys(self.peers, 0)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    def start(self) -> ClockSync:
+        # One thread per peer: a peer that does not answer (or a slow link, whose round
+        # trip is most of the timeout) must not delay the others' exchanges.
+        for peer in self.peers:
+            t = threading.Thread(
+                target=self._run, args=(peer,), name=f"clock-sync-{peer}", daemon=True
+            )
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(self.timeout_s + 1.0)
+
+    def estimate(self, peer: str) -> OffsetEstimate | None:
+        with self._lock:
+            f = self._filters.get(peer)
+            return None if f is None else f.estimate()
+
+    def offset_ns(self, peer: str) -> int | None:
+        est = self.estimate(peer)
+        return None if est is None else est.offset_ns
+
+    def poll_once(self) -> None:
+        """One ping to every peer, one after the other (for tests and tools)."""
+        for peer in self.peers:
+            if self._stop.is_set():
+                return
+            self._ping(peer)
+
+    def _ping(self, peer: str) -> None:
+        try:
+            got = self._pinger(peer, self.timeout_s)
+        except Exception:  # a closing session, say: count it, keep the thread alive
+            log.debug("ping %s failed", peer, exc_info=True)
+            got = None
+        with self._lock:
+            if got is None:
+                self.failures[peer] += 1
+            else:
+                self._filters[peer].add(*got)
+
+    def _run(self, peer: str) -> None:
+        while not self._stop.is_set():
+            started = time.monotonic()
+            self._ping(peer)
+            with self._lock:
+                warming = self._filters[peer].total < self.warmup
+            wait = (0.05 if warming else self.interval_s) - (time.monotonic() - started)
+            self._stop.wait(max(0.0, wait))

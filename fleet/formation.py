@@ -1,0 +1,200 @@
+"""How far a fleet is from its formation, from trajectories; and the demo's ring fleet.
+
+Formation error at time t: the RMS over robots of the distance of ``x_i - F_i`` from the
+fleet's mean of ``x - F`` (0 exactly in formation, whatever the formation's place, which
+consensus does not fix). Velocity spread: the largest distance of a robot's velocity
+from the fleet's mean velocity. A run converged when, averaged over its last second,
+the error is under :data:`FORMATION_TOL_M` and the spread under :data:`VELOCITY_TOL_MPS`
+(the issue's 5 cm and 2 cm/s); it converged at the first time after which both stay
+under those bounds to the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fleet.config import FleetConfig, config_from_dict
+
+__all__ = [
+    "FORMATION_TOL_M",
+    "VELOCITY_TOL_MPS",
+    "FormationSummary",
+    "Trajectories",
+    "formation_error",
+    "read_truth",
+    "ring_config",
+    "summarize",
+    "velocity_spread",
+]
+
+FloatArray = NDArray[np.float64]
+
+FORMATION_TOL_M = 0.05
+VELOCITY_TOL_MPS = 0.02
+FINAL_WINDOW_S = 1.0
+MOVED_M = 0.005  # a robot "has started" once it is this far from its start
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """Samples of every robot: ``t`` (s, wall clock), ``pos``/``vel`` ``(T, n, 2)``."""
+
+    ids: tuple[str, ...]
+    t: FloatArray
+    pos: FloatArray
+    vel: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    def until(self, t_end: float) -> Trajectories:
+        """The samples up to (and at) wall-clock time ``t_end``."""
+        keep = self.t <= t_end
+        return Trajectories(self.ids, self.t[keep], self.pos[keep], self.vel[keep])
+
+    def start_time(self) -> float | None:
+        """When the first robot started moving (None if none did)."""
+        if len(self) == 0:
+            return None
+        moved = np.linalg.norm(self.pos - self.pos[0], axis=2).max(axis=1) > MOVED_M
+        hits = np.flatnonzero(moved)
+        return None if hits.size == 0 else float(self.t[hits[0]])
+
+
+def read_truth(path: str | Path, ids: Sequence[str] | None = None) -> Trajectories:
+    """The emulator's truth log (``fleet emulate --truth``); a torn last line is skipped."""
+    rows: list[tuple[float, dict[str, list[float]]]] = []
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            try:
+                obj = json.loads(line)
+            except ValueError:
+                continue  # the writer's current line
+            rows.append((obj["t_ns"] / 1e9, obj["robots"]))
+    names = tuple(ids) if ids is not None else (tuple(rows[0][1]) if rows else ())
+    t = np.array([r[0] for r in rows], dtype=float)
+    data = np.array([[r[1][i] for i in names] for r in rows], dtype=float).reshape(
+        len(rows), len(names), 5
+    )
+    return Trajectories(names, t, data[..., 0:2], data[..., 3:5])
+
+
+def formation_error(pos: FloatArray, offsets: FloatArray) -> FloatArray:
+    """Per sample (``pos`` ``(T, n, 2)``, ``offsets`` ``(n, 2)``): see the module doc."""
+    rel = pos - offsets
+    dev = rel - rel.mean(axis=1, keepdims=True)
+    out: FloatArray = np.sqrt((dev**2).sum(axis=2).mean(axis=1))
+    return out
+
+
+def velocity_spread(vel: FloatArray) -> FloatArray:
+    dev = vel - vel.mean(axis=1, keepdims=True)
+    out: FloatArray = np.linalg.norm(dev, axis=2).max(axis=1)
+    return out
+
+
+@dataclass(frozen=True)
+class FormationSummary:
+    converged: bool
+    formation_error_m: float | None
+    velocity_spread_mps: float | None
+    time_to_converge_s: float | None  # from the first motion
+    initial_error_m: float | None
+    started_at: float | None  # wall-clock s of the first motion
+
+
+def summarize(traj: Trajectories, offsets: FloatArray) -> FormationSummary:
+    if len(traj) == 0:
+        return FormationSummary(False, None, None, None, None, None)
+    err = formation_error(traj.pos, offsets)
+    spread = velocity_spread(traj.vel)
+    final = traj.t >= traj.t[-1] - FINAL_WINDOW_S
+    e_final = float(err[final].mean())
+    s_final = float(spread[final].mean())
+    converged = e_final < FORMATION_TOL_M and s_final < VELOCITY_TOL_MPS
+    start = traj.start_time()
+    t_conv = None
+    if converged and start is not None:
+        bad = np.flatnonzero((err >= FORMATION_TOL_M) | (spread >= VELOCITY_TOL_MPS))
+        first_ok = 0 if bad.size == 0 else int(bad[-1]) + 1
+        if first_ok < len(traj):
+            t_conv = max(0.0, float(traj.t[first_ok]) - start)
+    return FormationSummary(
+        converged, e_final, s_final, t_conv, float(err[0]), start
+    )
+
+
+# -- the demo's --robots N fleet ------------------------------------------------------------
+
+ROOM = (4.0, 5.0)
+_MIN_SPACING_M = 0.45  # neighbours on the circle, and starts, at least this far apart
+_MAX_RADIUS_M = 1.5
+
+
+def ring_config(
+    n: int,
+    *,
+    seed: int = 0,
+    delay_s: float = 0.05,
+    rate_hz: float = 50.0,
+    name: str = "demo-ring",
+) -> FleetConfig:
+    """``n`` robots on a bidirectional ring (weights 1, ``delay_s`` on every link), offsets
+    evenly on a circle around the origin, starts scattered over the room (seeded)."""
+    if n < 2:
+        raise ValueError(f"a ring needs at least 2 robots, got {n}")
+    # + 1 mm: the offsets are rounded to 0.1 mm below, which must not bring them closer.
+    radius = max(0.6, _MIN_SPACING_M / (2.0 * math.sin(math.pi / n)) + 1e-3)
+    if radius > _MAX_RADIUS_M:
+        n_max = int(math.pi / math.asin(_MIN_SPACING_M / (2.0 * _MAX_RADIUS_M)))
+        raise ValueError(
+            f"{n} robots on a circle {_MIN_SPACING_M} m apart do not fit the "
+            f"{ROOM[0]:g} m x {ROOM[1]:g} m room; use at most {n_max}"
+        )
+    rng = np.random.default_rng(seed)
+    starts: list[tuple[float, float]] = []
+    margin = 0.45
+    tries = 0
+    while len(starts) < n:
+        tries += 1
+        if tries > 100_000:
+            raise ValueError(f"could not scatter {n} starts {_MIN_SPACING_M} m apart")
+        p = (
+            round(float(rng.uniform(margin, ROOM[0] - margin)), 3),
+            round(float(rng.uniform(margin, ROOM[1] - margin)), 3),
+        )
+        if all(math.dist(p, q) >= _MIN_SPACING_M for q in starts):
+            starts.append(p)
+    # Robot k takes the k-th start by angle around the starts' centroid, the same order
+    # as the offsets on the circle, so that few paths cross on the way to formation.
+    cx = sum(p[0] for p in starts) / n
+    cy = sum(p[1] for p in starts) / n
+    starts.sort(key=lambda p: math.atan2(p[1] - cy, p[0] - cx))
+    robots = []
+    for k in range(n):
+        a = 2.0 * math.pi * k / n
+        robots.append(
+            {
+                "id": f"r{k + 1}",
+                "offset": [round(radius * math.cos(a), 4), round(radius * math.sin(a), 4)],
+                "start": [starts[k][0], starts[k][1]],
+            }
+        )
+    links = [
+        {"from": f"r{k + 1}", "to": f"r{(k + 1) % n + 1}", "delay": delay_s, "both_ways": True}
+        for k in range(n if n > 2 else 1)
+    ]
+    data = {
+        "fleet": {"name": name, "rate_hz": rate_hz},
+        "gains": {"k1": 1.0, "k2": 1.4},
+        "robots": robots,
+        "links": links,
+    }
+    return config_from_dict(data, f"--robots {n}")

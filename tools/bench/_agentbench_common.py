@@ -1,0 +1,411 @@
+"""Shared pieces of ``bench_agent_latency.py`` and ``bench_agent_jitter.py``.
+
+Loopback Zenoh wiring (as tests/test_agent.py: every process listens on its own free
+port and connects to every process started before it; multicast and gossip scouting
+off), the temporary ``fleet.toml``, the emulator process, a process group that is always
+cleaned up (SIGTERM, then SIGKILL after a timeout), CPU accounting from ``/proc`` and an
+observer session that keeps each agent's latest diag message.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+LOCALHOST = "127.0.0.1"
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent.parent
+ROOM_W, ROOM_L = 4.0, 5.0  # the default anchors' room (fleet.config._DEFAULT_ANCHORS)
+MIN_SPACING_M = 0.45  # centre-to-centre on one circle (> 0.4 m, the brief's floor)
+RING_RADII_M = (1.6, 1.0, 0.4)  # concentric circles, 0.6 m apart, all inside the fence
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind((LOCALHOST, 0))
+        return int(s.getsockname()[1])
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/{LOCALHOST}:{port}"
+
+
+def listening_ports() -> set[int]:
+    """Loopback TCP ports in LISTEN state (``/proc/net/tcp``; no connection is made, so a
+    Zenoh listener never sees a stray probe)."""
+    out: set[int] = set()
+    with contextlib.suppress(OSError), open("/proc/net/tcp") as fh:
+        next(fh, None)
+        for line in fh:
+            parts = line.split()
+            if len(parts) > 3 and parts[3] == "0A":
+                out.add(int(parts[1].rsplit(":", 1)[1], 16))
+    return out
+
+
+def wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if port in listening_ports():
+            return
+        if proc.poll() is not None:
+            raise RuntimeError(f"process {proc.pid} exited ({proc.returncode}) before listening")
+        time.sleep(0.02)
+    raise RuntimeError(f"nothing listens on port {port} after {timeout_s:g} s")
+
+
+def percentiles(values: Sequence[float] | np.ndarray) -> dict[str, float | None]:
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return {"n": 0, "p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"n": int(a.size), "p50": float(p50), "p99": float(p99), "max": float(a.max())}
+
+
+def fmt(x: float | None, digits: int = 3) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+# -- fleet.toml ------------------------------------------------------------------------------
+
+
+def circle_layout(n: int) -> list[tuple[float, float]]:
+    """``n`` points around the room's centre on concentric circles (outer first), at least
+    ``MIN_SPACING_M`` apart along a circle and 0.6 m between circles. One circle holds 22,
+    so 32 robots use two (a single circle with 0.4 m spacing does not fit a 4 m room)."""
+    cx, cy = ROOM_W / 2.0, ROOM_L / 2.0
+    caps = [max(1, int(2.0 * math.pi * r / MIN_SPACING_M)) for r in RING_RADII_M]
+    if n > sum(caps):
+        raise ValueError(f"at most {sum(caps)} robots fit the room at this spacing")
+    if n <= caps[0]:
+        counts = [n]
+    else:
+        counts, left = [], n
+        for cap in caps:
+            counts.append(min(cap, left))
+            left -= counts[-1]
+            if left == 0:
+                break
+    pts: list[tuple[float, float]] = []
+    for ring, k in enumerate(counts):
+        r = RING_RADII_M[ring]
+        phase = 0.5 * ring  # so the circles' robots do not line up radially
+        for i in range(k):
+            a = phase + 2.0 * math.pi * i / k
+            pts.append((round(cx + r * math.cos(a), 4), round(cy + r * math.sin(a), 4)))
+    return pts
+
+
+def fleet_toml(name: str, n: int, rate_hz: float) -> str:
+    """``n`` robots ``r1``..``rn`` already in formation (offset = start - centre), all on
+    ``"sim"`` devices, linked in a ring ``r_i <-> r_{i+1}`` (both ways)."""
+    cx, cy = ROOM_W / 2.0, ROOM_L / 2.0
+    lines = [f'[fleet]\nname = "{name}"\nrate_hz = {rate_hz:g}\n', "[gains]\nk1 = 1.0\nk2 = 1.4\n"]
+    for i, (x, y) in enumerate(circle_layout(n)):
+        lines.append(
+            f'[[robots]]\nid = "r{i + 1}"\noffset = [{x - cx:.4f}, {y - cy:.4f}]\n'
+            f'start = [{x:.4f}, {y:.4f}]\nmotor = "sim"\nuwb = "sim"\n'
+        )
+    pairs = [(i, i + 1) for i in range(n - 1)] + ([(n - 1, 0)] if n > 2 else [])
+    for a, b in pairs:
+        lines.append(f'[[links]]\nfrom = "r{a + 1}"\nto = "r{b + 1}"\nboth_ways = true\n')
+    return "".join(lines)
+
+
+# -- processes -------------------------------------------------------------------------------
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    log_fh: IO[bytes]
+
+    def tail(self, n: int = 15) -> str:
+        with contextlib.suppress(OSError):
+            lines = self.log_path.read_text(errors="replace").splitlines()
+            return "\n".join(lines[-n:])
+        return ""
+
+
+@dataclass
+class ProcGroup:
+    """Every child process of a run; :meth:`stop_all` is idempotent and always safe."""
+
+    workdir: Path
+    procs: list[Proc] = field(default_factory=list)
+
+    def spawn(self, name: str, argv: Sequence[str], *, stdout: bool = False) -> Proc:
+        log_path = self.workdir / f"{name}.log"
+        fh = open(log_path, "wb")  # noqa: SIM115 - closed in stop_all
+        popen = subprocess.Popen(
+            list(argv),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE if stdout else subprocess.DEVNULL,
+            stderr=fh,
+            cwd=REPO,
+            start_new_session=True,  # Ctrl-C reaches only us; we stop the children ourselves
+        )
+        proc = Proc(name, popen, log_path, fh)
+        self.procs.append(proc)
+        return proc
+
+    def signal_all(self, sig: int, procs: Sequence[Proc] | None = None) -> None:
+        for p in self.procs if procs is None else procs:
+            if p.popen.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.popen.send_signal(sig)
+
+    def stop(self, procs: Sequence[Proc], timeout_s: float = 10.0) -> None:
+        """SIGTERM, wait up to ``timeout_s`` in all, SIGKILL what is left."""
+        self.signal_all(signal.SIGTERM, procs)
+        deadline = time.monotonic() + timeout_s
+        for p in procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.popen.wait(max(0.0, deadline - time.monotonic()))
+        for p in procs:
+            if p.popen.poll() is None:
+                log(f"  {p.name} (pid {p.popen.pid}) did not stop in {timeout_s:g} s: SIGKILL")
+                with contextlib.suppress(ProcessLookupError):
+                    p.popen.kill()
+                p.popen.wait(5.0)
+
+    def stop_all(self, timeout_s: float = 10.0) -> None:
+        """Stop everything, the emulator last (so no agent sees its devices vanish)."""
+        self.stop([p for p in self.procs if p.name != "emulator"], timeout_s)
+        self.stop([p for p in self.procs if p.name == "emulator"], timeout_s)
+        for p in self.procs:
+            with contextlib.suppress(OSError):
+                p.log_fh.close()
+            if p.popen.stdout is not None:
+                with contextlib.suppress(OSError):
+                    p.popen.stdout.close()
+        self.procs = []
+
+    def remove_workdir(self) -> None:
+        """After a clean run only: on failure the logs stay for the error message."""
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+
+def read_json_stdout(proc: Proc, timeout_s: float) -> dict[str, Any] | None:
+    """The last JSON line the worker printed on stdout (after it exited)."""
+    try:
+        out, _ = proc.popen.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return None
+    for line in reversed((out or b"").decode(errors="replace").splitlines()):
+        with contextlib.suppress(ValueError):
+            obj = json.loads(line)
+            if isinstance(obj, dict):
+                return obj
+    return None
+
+
+def start_emulator(
+    group: ProcGroup, config: Path, lifetime_s: float, timeout_s: float = 30.0
+) -> dict[str, Any]:
+    """``fleet emulate --devices-json`` in its own process; the devices map once ready.
+    ``lifetime_s`` is its ``--duration``: a safety net should we be killed by SIGKILL."""
+    devices = group.workdir / "devices.json"
+    proc = group.spawn(
+        "emulator",
+        [
+            sys.executable,
+            "-m",
+            "fleet.cli",
+            "emulate",
+            "--config",
+            str(config),
+            "--devices-json",
+            str(devices),
+            "--duration",
+            f"{lifetime_s:g}",
+        ],
+    )
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if devices.exists():
+            data: dict[str, Any] = json.loads(devices.read_text())
+            return data
+        if proc.popen.poll() is not None:
+            raise RuntimeError(f"fleet emulate exited ({proc.popen.returncode}):\n{proc.tail()}")
+        time.sleep(0.05)
+    raise RuntimeError(f"fleet emulate wrote no devices in {timeout_s:g} s:\n{proc.tail()}")
+
+
+def make_workdir(prefix: str) -> Path:
+    return Path(tempfile.mkdtemp(prefix=prefix))
+
+
+# -- CPU -------------------------------------------------------------------------------------
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def machine_jiffies() -> tuple[int, int]:
+    """(busy, total) jiffies over all CPUs from ``/proc/stat``."""
+    with open("/proc/stat") as fh:
+        vals = [int(v) for v in fh.readline().split()[1:]]
+    idle = vals[3] + (vals[4] if len(vals) > 4 else 0)  # idle + iowait
+    total = sum(vals[:8])  # guest time is already inside user
+    return total - idle, total
+
+
+def proc_cpu_s(pid: int) -> float:
+    """On-CPU time of one process, seconds, summed over its live threads from
+    ``/proc/<pid>/task/*/schedstat`` (nanoseconds, exact; ``utime``/``stime`` are sampled
+    at the scheduler tick, which over-charges processes that wake at 50 or 100 Hz).
+    Falls back to utime + stime; 0 once the process is gone."""
+    total_ns = 0
+    found = False
+    with contextlib.suppress(OSError):
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with contextlib.suppress(OSError, ValueError, IndexError):
+                with open(f"/proc/{pid}/task/{task}/schedstat") as fh:
+                    total_ns += int(fh.read().split()[0])
+                found = True
+    if found:
+        return total_ns / 1e9
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            rest = fh.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(rest[11]) + int(rest[12])) / CLK_TCK
+
+
+@dataclass
+class CpuMark:
+    t: float
+    busy: int
+    total: int
+    per_proc: dict[str, float]
+
+
+def cpu_mark(procs: Sequence[Proc]) -> CpuMark:
+    busy, total = machine_jiffies()
+    return CpuMark(time.monotonic(), busy, total, {p.name: proc_cpu_s(p.popen.pid) for p in procs})
+
+
+def cpu_between(a: CpuMark, b: CpuMark) -> dict[str, Any]:
+    """Cores in use between two marks: the machine as a whole and per process."""
+    wall = b.t - a.t
+    ncpu = os.cpu_count() or 1
+    machine = (b.busy - a.busy) / max(1, b.total - a.total) * ncpu
+    per = {k: (b.per_proc.get(k, 0.0) - v) / wall for k, v in a.per_proc.items()}
+    return {"wall_s": wall, "machine_cores": machine, "ncpu": ncpu, "per_proc_cores": per}
+
+
+# -- diag observer ---------------------------------------------------------------------------
+
+
+class DiagObserver:
+    """A Zenoh session on its own port connected to every agent, keeping each robot's
+    latest diag (and every diag, for per-second series).
+
+    It would be ``Bus.subscribe_diag``, but ``fleet.diag.decode_diag`` used to pass
+    ``max_buffer_size`` to ``msgpack.unpackb``, which msgpack 1.x does not take, so every
+    diag was dropped as ``bad_diag`` there. This decodes with ``decode_diag`` and falls
+    back to a plain ``msgpack.unpackb`` (``fallback_decodes`` counts the times).
+    """
+
+    def __init__(self, prefix: str, connect: Sequence[str]) -> None:
+        import zenoh
+
+        from fleet.bus import zenoh_config
+        from fleet.config import ZenohSection
+
+        conf = zenoh_config(
+            ZenohSection(),
+            listen=(endpoint(free_port()),),
+            connect=tuple(connect),
+            multicast_scouting=False,
+            gossip_scouting=False,
+        )
+        self._lock = threading.Lock()
+        self.latest: dict[str, dict[str, Any]] = {}
+        self.history: dict[str, list[dict[str, Any]]] = {}
+        self.fallback_decodes = 0
+        self.prefix = prefix
+        self.session = zenoh.open(conf)
+        self.sub = self.session.declare_subscriber(f"{prefix}/*/diag", self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        import msgpack
+
+        from fleet.diag import decode_diag
+
+        payload = sample.payload.to_bytes()
+        try:
+            diag = decode_diag(payload)
+        except ValueError:
+            try:
+                obj = msgpack.unpackb(payload, raw=False)
+            except Exception:
+                return
+            if not isinstance(obj, dict) or not isinstance(obj.get("id"), str):
+                return
+            diag = obj
+            self.fallback_decodes += 1
+        robot_id = str(sample.key_expr)[len(self.prefix) + 1 :].split("/", 1)[0]
+        self._on_diag(robot_id, diag)
+
+    def _on_diag(self, robot_id: str, diag: dict[str, Any]) -> None:
+        with self._lock:
+            self.latest[robot_id] = diag
+            self.history.setdefault(robot_id, []).append(diag)
+
+    def snapshot(self) -> dict[str, dict[str, Any]]:
+        with self._lock:
+            return dict(self.latest)
+
+    def series(self, robot_id: str) -> list[dict[str, Any]]:
+        with self._lock:
+            return list(self.history.get(robot_id, []))
+
+    def wait(self, pred: Any, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if pred(self.snapshot()):
+                return True
+            time.sleep(0.1)
+        return bool(pred(self.snapshot()))
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.sub.undeclare()  # type: ignore[no-untyped-call]
+        self.session.close()  # type: ignore[no-untyped-call]
+
+
+def sigterm_as_interrupt() -> None:
+    """SIGTERM raises KeyboardInterrupt, so the harness's cleanup runs for it too."""
+
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+
+
+def load_average() -> tuple[float, float, float]:
+    return os.getloadavg()

@@ -1,0 +1,419 @@
+"""Benchmark: control-loop period jitter of N agent processes plus the emulator, one host.
+
+    python tools/bench/bench_agent_jitter.py [--robots 4,8,16,32] [--rates 50,100]
+        [--duration 20] [--baseline all|none] [--json OUT]
+    python tools/bench/bench_agent_jitter.py --quick       # smoke run, < 60 s
+
+Per configuration (N robots, rate):
+
+* ``agents``: one ``fleet emulate`` process serving N emulated robots, and N worker
+  processes (tools/bench/_agentbench_agent.py: a real ``fleet.agent.Agent`` run as
+  ``fleet agent`` runs it) on loopback Zenoh, each listening on its own free port and
+  connected to every agent started before it, multicast and gossip scouting off. The
+  fleet.toml puts the robots on a circle around the room's centre (two concentric
+  circles above 22 robots: one circle with > 0.4 m spacing does not fit the 4 m room),
+  with matching offsets, so they start in formation; links form a ring
+  ``r_i <-> r_{i+1}``, both ways. The agents are started one after another, each
+  once the previous one listens, so their tick phases are spread by their start-up
+  times (no deliberate stagger is added). An observer session connected to every
+  agent keeps each agent's latest diag message.
+* ``bare zenoh``: the baseline, N tools/bench/_agentbench_bare.py processes wired the
+  same way, ticking on the agent's schedule and doing nothing per tick but publishing
+  76 bytes (each subscribes to everyone's key with a callback that only counts, so the
+  traffic is the agents'). No emulator. ``bare ring-sub`` (``--baseline ring``):
+  each subscribes to its two ring neighbours' keys only; ``bare pub-only``
+  (``--baseline pub-only``): no subscriber, so Zenoh sends nothing at all;
+  ``--baseline every`` runs all three.
+
+Measurement window: once every process is up (and, for agents, has published a
+diag), ``--settle`` s later, SIGUSR1 clears every process's period record and
+overrun count, so the start-up of the others is left out; the window is ``--duration``
+s (agents: up to the next diag message). jitter = |period - 1/rate| where period is
+the time between the starts of consecutive control steps, as in ``fleet.diag``.
+
+Columns (over the N processes): ``p50`` median of their p50 jitter; ``p99 med`` and
+``p99 max`` the median and the max of their p99 jitter; ``max`` the largest single
+jitter; ``overruns`` total missed deadlines / total loops; ``cpu`` cores in use, the
+machine as a whole (/proc/stat: includes other users' work, but it is sampled at the
+scheduler tick and under-counts light periodic loads like these; trust it when it reads
+near the core count) and our processes, exactly (/proc/<pid>/task/*/schedstat: the
+emulator, the N workers); the 1-minute load average at the start (it lags: it still
+shows a previous heavy row for a minute or two).
+
+Targets: agents, 16 at 100 Hz: p99 (max over agents) < 1 ms. Bare zenoh, 32 at
+100 Hz: p99 < 0.1 ms, using about one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import _agentbench_common as c
+
+HERE = Path(__file__).resolve().parent
+AGENT_WORKER = HERE / "_agentbench_agent.py"
+BARE_WORKER = HERE / "_agentbench_bare.py"
+TARGET_AGENT_P99_MS = 1.0  # 16 agents at 100 Hz
+TARGET_BARE_P99_MS = 0.1  # 32 bare processes at 100 Hz
+START_BUDGET_S = 180.0  # all N processes of a row must be up within this
+FRESH_S = 2.0  # a final diag older than this before the window's end is stale
+
+
+def _summary(per: list[dict[str, Any]]) -> dict[str, Any]:
+    """Across processes: each entry has jitter_ms {p50, p99, max}, loops, overruns."""
+    p50 = [x["jitter_ms"]["p50"] for x in per if x["jitter_ms"].get("p50") is not None]
+    p99 = [x["jitter_ms"]["p99"] for x in per if x["jitter_ms"].get("p99") is not None]
+    mx = [x["jitter_ms"]["max"] for x in per if x["jitter_ms"].get("max") is not None]
+    return {
+        "processes": len(per),
+        "reported": len(p99),
+        "p50_median_ms": statistics.median(p50) if p50 else None,
+        "p99_median_ms": statistics.median(p99) if p99 else None,
+        "p99_max_ms": max(p99) if p99 else None,
+        "max_ms": max(mx) if mx else None,
+        "loops": sum(int(x.get("loops") or 0) for x in per),
+        "overruns": sum(int(x.get("overruns") or 0) for x in per),
+    }
+
+
+def _spawn_chain(
+    group: c.ProcGroup, n: int, argv_for: Any, start_timeout_s: float, retries: int = 2
+) -> tuple[list[c.Proc], list[int], int]:
+    """Start the N workers one after another, each once the one before listens. A worker
+    that dies before listening (an agent whose board does not answer ``configure`` in
+    time on an overloaded machine) is started again, on a new port, up to ``retries``
+    times; the number of restarts is returned and reported."""
+    ports: list[int] = []
+    procs: list[c.Proc] = []
+    restarts = 0
+    budget_end = time.monotonic() + START_BUDGET_S
+    for i in range(n):
+        if time.monotonic() > budget_end:
+            raise RuntimeError(
+                f"only {i} of {n} processes started within {START_BUDGET_S:g} s "
+                "(the machine is overloaded)"
+            )
+        for attempt in range(retries + 1):
+            port = c.free_port()
+            argv = argv_for(i, port)
+            for q in ports:
+                argv += ["--connect", c.endpoint(q)]
+            proc = group.spawn(
+                f"w{i + 1}" + (f"-retry{attempt}" if attempt else ""), argv, stdout=True
+            )
+            try:
+                c.wait_listening(port, proc.popen, start_timeout_s)
+                break
+            except RuntimeError as exc:
+                if proc.popen.poll() is None or attempt == retries:
+                    raise RuntimeError(f"worker {i + 1}: {exc}\n{proc.tail(5)}") from None
+                restarts += 1
+                c.log(f"  worker {i + 1} died before listening, restarting: {proc.tail(1)}")
+        ports.append(port)
+        procs.append(proc)
+    if time.monotonic() > budget_end:
+        c.log(f"  (start-up took longer than {START_BUDGET_S:g} s: the machine is overloaded)")
+    return procs, ports, restarts
+
+
+def _measure(
+    group: c.ProcGroup, procs: list[c.Proc], duration_s: float, label: str
+) -> tuple[dict[str, Any], int, int]:
+    group.signal_all(signal.SIGUSR1, procs)
+    reset_ns = time.time_ns()
+    load = c.load_average()
+    mark0 = c.cpu_mark(group.procs)
+    c.log(f"  {label}: measuring {duration_s:g} s (load average {load[0]:.2f})")
+    time.sleep(duration_s)
+    mark1 = c.cpu_mark(group.procs)
+    cpu = c.cpu_between(mark0, mark1)
+    per = cpu["per_proc_cores"]
+    cpu["emulator_cores"] = per.get("emulator", 0.0)
+    cpu["workers_cores"] = sum(v for k, v in per.items() if k != "emulator")
+    cpu["load_average_start"] = load
+    cpu["load_average_end"] = c.load_average()
+    return cpu, reset_ns, time.time_ns()
+
+
+def run_agents(n: int, rate: float, duration_s: float, settle_s: float) -> dict[str, Any]:
+    workdir = c.make_workdir(f"agentbench-jitter-{n}-")
+    name = f"jitbench{os.getpid()}n{n}"
+    cfg_path = workdir / "fleet.toml"
+    cfg_path.write_text(c.fleet_toml(name, n, rate))
+    group = c.ProcGroup(workdir)
+    observer: c.DiagObserver | None = None
+    ids = [f"r{i + 1}" for i in range(n)]
+    lifetime = 2 * START_BUDGET_S + settle_s + duration_s + 60.0  # the safety net
+    try:
+        devices = c.start_emulator(group, cfg_path, lifetime + 60.0)
+
+        def argv_for(i: int, port: int) -> list[str]:
+            rid = ids[i]
+            return [
+                sys.executable,
+                str(AGENT_WORKER),
+                "--config",
+                str(cfg_path),
+                "--robot",
+                rid,
+                "--motor",
+                devices[rid]["motor"],
+                "--uwb",
+                devices[rid]["uwb"],
+                "--listen",
+                c.endpoint(port),
+                "--duration",
+                f"{lifetime:g}",
+            ]
+
+        t0 = time.monotonic()
+        procs, ports, restarts = _spawn_chain(group, n, argv_for, 60.0)
+        c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
+        observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
+        if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
+            missing = [r for r in ids if r not in observer.snapshot()]
+            raise RuntimeError(f"no diag from {missing} in 30 s")
+        time.sleep(settle_s)
+        snap = observer.snapshot()
+        driving0 = sum(1 for r in ids if snap[r]["safety"]["driving"])
+        cpu, reset_ns, end_ns = _measure(group, procs, duration_s, f"{n} agents at {rate:g} Hz")
+        observer.wait(lambda s: all(s[r]["t_ns"] >= end_ns for r in ids), 10.0)
+        final = observer.snapshot()
+        exited = sum(1 for p in procs if p.popen.poll() is not None)
+    finally:
+        if observer is not None:
+            observer.close()
+        group.stop_all()
+    group.remove_workdir()
+    fresh = [r for r in ids if final[r]["t_ns"] >= max(reset_ns, end_ns - FRESH_S * 1e9)]
+    per = [
+        {
+            "id": r,
+            "jitter_ms": final[r]["loop"]["jitter_ms"],
+            "period_ms": final[r]["loop"]["period_ms"],
+            "loops": final[r]["loop"]["loops"],
+            "overruns": final[r]["loop"]["overruns"],
+            "driving": final[r]["safety"]["driving"],
+            "diag_age_at_end_s": (end_ns - final[r]["t_ns"]) / 1e9,
+            "safety_stops": final[r]["safety"]["stops"],
+        }
+        for r in fresh
+    ]
+    return {
+        "kind": "agents",
+        "robots": n,
+        "rate_hz": rate,
+        "duration_s": duration_s,
+        "summary": {**_summary(per), "processes": n},
+        "restarts": restarts,
+        "exited_early": exited,
+        "driving_at_start": driving0,
+        "driving_at_end": sum(1 for x in per if x["driving"]),
+        "cpu": cpu,
+        "per_process": per,
+    }
+
+
+BARE_KINDS = {"all": "bare zenoh", "ring": "bare ring-sub", "pub-only": "bare pub-only"}
+
+
+def run_bare(
+    n: int, rate: float, duration_s: float, settle_s: float, subscribe: str = "all"
+) -> dict[str, Any]:
+    """``subscribe``: "all" (everyone's key, like an agent), "ring" (the two ring
+    neighbours' keys only, like an agent's in-neighbours), "pub-only" (none)."""
+    workdir = c.make_workdir(f"agentbench-bare-{n}-")
+    group = c.ProcGroup(workdir)
+    lifetime = 2 * START_BUDGET_S + settle_s + duration_s + 60.0
+    try:
+
+        def argv_for(i: int, port: int) -> list[str]:
+            return [
+                sys.executable,
+                str(BARE_WORKER),
+                "--id",
+                str(i + 1),
+                "--rate",
+                f"{rate:g}",
+                "--listen",
+                c.endpoint(port),
+                "--duration",
+                f"{lifetime:g}",
+            ] + {
+                "all": [],
+                "pub-only": ["--no-subscribe"],
+                "ring": ["--subscribe-to", f"{(i - 1) % n + 1},{(i + 1) % n + 1}"],
+            }[subscribe]
+
+        t0 = time.monotonic()
+        procs, _, restarts = _spawn_chain(group, n, argv_for, 60.0)
+        c.log(f"  {n} bare processes listening after {time.monotonic() - t0:.1f} s")
+        time.sleep(settle_s)
+        cpu, _, _ = _measure(group, procs, duration_s, f"{n} bare zenoh at {rate:g} Hz")
+        exited = sum(1 for p in procs if p.popen.poll() is not None)
+        group.stop(procs)
+        results = [c.read_json_stdout(p, 10.0) for p in procs]
+    finally:
+        group.stop_all()
+    group.remove_workdir()
+    per = [r for r in results if r is not None]
+    return {
+        "kind": BARE_KINDS[subscribe],
+        "robots": n,
+        "rate_hz": rate,
+        "duration_s": duration_s,
+        "summary": {**_summary(per), "processes": n},
+        "restarts": restarts,
+        "exited_early": exited,
+        "cpu": cpu,
+        "per_process": per,
+    }
+
+
+def render(rows: list[dict[str, Any]]) -> bool:
+    print(f"Python {platform.python_version()}, {os.cpu_count()} CPUs; jitter in ms")
+    head = (
+        f"  {'processes':<13} {'N':>3} {'Hz':>4} {'p50':>7} {'p99 med':>8} {'p99 max':>8} "
+        f"{'max':>7} {'overruns':>14} {'cpu machine':>11} {'emu':>5} {'ours':>5} {'load':>5}"
+    )
+    print(head)
+    verdicts: list[str] = []
+    ok = True
+    for r in rows:
+        if "error" in r:
+            first = r["error"].splitlines()[0]
+            print(f"  {r['kind']:<13} {r['robots']:>3} {r['rate_hz']:>4g} FAILED: {first}")
+            if r["kind"] == "agents" and r["robots"] == 16 and r["rate_hz"] == 100:
+                ok = False
+                verdicts.append("target agents 16 at 100 Hz: MISSED (the run failed)")
+            continue
+        s, cpu = r["summary"], r["cpu"]
+        over = f"{s['overruns']}/{s['loops']}"
+        emu = f"{cpu['emulator_cores']:.2f}" if r["kind"] == "agents" else "—"
+        note = ""
+        if r["kind"] == "agents" and r["driving_at_end"] < r["robots"]:
+            note = f"  ({r['driving_at_end']}/{r['robots']} driving at the end)"
+        if r.get("exited_early"):
+            note += f"  ({r['exited_early']} exited during the window)"
+        if r.get("restarts"):
+            note += f"  ({r['restarts']} restarted at start-up)"
+        if s["reported"] < s["processes"]:
+            note += f"  (only {s['reported']}/{s['processes']} reported in the window)"
+        print(
+            f"  {r['kind']:<13} {r['robots']:>3} {r['rate_hz']:>4g} {c.fmt(s['p50_median_ms']):>7} "
+            f"{c.fmt(s['p99_median_ms']):>8} {c.fmt(s['p99_max_ms']):>8} {c.fmt(s['max_ms']):>7} "
+            f"{over:>14} {cpu['machine_cores']:>11.2f} {emu:>5} {cpu['workers_cores']:>5.2f} "
+            f"{cpu['load_average_start'][0]:>5.2f}{note}"
+        )
+        p99 = s["p99_max_ms"]
+        if r["kind"] == "agents" and r["robots"] == 16 and r["rate_hz"] == 100:
+            met = p99 is not None and p99 < TARGET_AGENT_P99_MS
+            met &= s["reported"] == s["processes"] and not r.get("exited_early")
+            ok &= met
+            verdicts.append(
+                f"target agents 16 at 100 Hz p99 < {TARGET_AGENT_P99_MS:g} ms: "
+                + ("met" if met else "MISSED")
+            )
+        if r["kind"].startswith("bare") and r["robots"] == 32 and r["rate_hz"] == 100:
+            met = p99 is not None and p99 < TARGET_BARE_P99_MS
+            met &= s["reported"] == s["processes"]
+            verdicts.append(
+                f"reference {r['kind']} 32 at 100 Hz p99 < {TARGET_BARE_P99_MS:g} ms: "
+                + ("reproduced" if met else "NOT reproduced")
+                + f" (our processes used {cpu['workers_cores']:.2f} cores)"
+            )
+    for v in verdicts:
+        print(v)
+    if not verdicts:
+        print("(no target configuration in this run: 16 agents / 32 bare at 100 Hz)")
+    return ok
+
+
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def _floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--robots", type=_ints, default=[4, 8, 16, 32], help="comma list of N")
+    p.add_argument("--rates", type=_floats, default=[50.0, 100.0], help="comma list of Hz")
+    p.add_argument("--duration", type=float, default=20.0, help="measurement window per row, s")
+    p.add_argument("--settle", type=float, default=2.0, help="s after all are up, before reset")
+    p.add_argument(
+        "--baseline",
+        choices=["all", "ring", "pub-only", "every", "none"],
+        default="all",
+        help="bare zenoh rows too: all (each subscribes to everyone, as an agent does; the "
+        "default), ring (to its two ring neighbours only), pub-only (no subscriber, so "
+        "nothing crosses the network), every (all three), none",
+    )
+    p.add_argument("--no-agents", action="store_true", help="only the bare baseline rows")
+    p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
+    p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.robots, args.rates, args.duration, args.settle = [4], [100.0], 5.0, 1.0
+    c.sigterm_as_interrupt()
+    rows: list[dict[str, Any]] = []
+    try:
+        for rate in args.rates:
+            for n in args.robots:
+                subs = {
+                    "all": ["all"],
+                    "ring": ["ring"],
+                    "pub-only": ["pub-only"],
+                    "every": ["all", "ring", "pub-only"],
+                    "none": [],
+                }[args.baseline]
+                kinds = [BARE_KINDS[x] for x in subs] + ([] if args.no_agents else ["agents"])
+                by_kind = {v: k for k, v in BARE_KINDS.items()}
+                for kind in kinds:
+                    c.log(f"{kind}, {n} at {rate:g} Hz")
+                    try:
+                        if kind == "agents":
+                            rows.append(run_agents(n, rate, args.duration, args.settle))
+                        else:
+                            rows.append(
+                                run_bare(n, rate, args.duration, args.settle, by_kind[kind])
+                            )
+                    except RuntimeError as exc:  # this row failed; the others still run
+                        c.log(f"  FAILED: {exc}")
+                        rows.append({"kind": kind, "robots": n, "rate_hz": rate, "error": str(exc)})
+    except KeyboardInterrupt:
+        c.log("interrupted; every process was stopped")
+        if not rows:
+            return 130
+    ok = render(rows)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(
+                {
+                    "benchmark": "agent_jitter",
+                    "python": platform.python_version(),
+                    "ncpu": os.cpu_count(),
+                    "rows": rows,
+                },
+                fh,
+                indent=2,
+            )
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

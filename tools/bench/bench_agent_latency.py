@@ -1,0 +1,285 @@
+"""Benchmark: State latency from publish to use, a real agent against raw Zenoh.
+
+    python tools/bench/bench_agent_latency.py [--duration 20] [--rate 50] [--json OUT]
+    python tools/bench/bench_agent_latency.py --quick      # smoke run, < 60 s
+
+Setup, all on loopback in one run: one ``fleet emulate`` process serving two emulated
+robots (r1, r2, linked both ways, already in formation), and two worker processes
+(tools/bench/_agentbench_agent.py), each running one real ``fleet.agent.Agent`` on its
+robot's emulated board and tag exactly as ``fleet agent`` does, *and*, in the same
+process, a plain zenoh-python publisher/subscriber pair on its own session and key
+(``agentbench/raw/<id>``) publishing at the same rate a payload as long as an encoded
+State (76 bytes), stamped with ``time.time_ns()``. One emulator process rather than
+one per worker: the workers then hold only what a robot's computer runs (the world's
+1 kHz stepping thread would otherwise compete for each worker's GIL and bias both
+measurements by the emulator's, not the agent's, cost).
+
+Measurement window: once both agents are driving and have latency samples, SIGUSR1
+clears the agents' latency rings and the raw samples in both workers together; the
+window then runs ``--duration`` s and ends with the next diag message.
+
+Rows, per direction (sender -> receiver):
+
+* raw zenoh: receive-callback time minus the sender's stamp, over every raw sample.
+* agent: the receiver's own measurement, ``neighbours[sender].latency_ms`` of its last
+  diag: receipt time in the agent's state callback (after decode, validation, seq
+  filter and store) minus the sender's ``t_ns`` moved onto the receiver's clock with the
+  ping-measured offset (``offset_ms`` is shown: on one host the true offset is 0, so it
+  is the clock-sync error that the agent's figure carries).
+* agent minus offset: the agent's p50 minus its final offset estimate, i.e. without
+  the clock-sync error (approximate: the estimate may change during the window).
+* ratio = agent p50 / raw p50 (the verdict), and the same without the offset.
+  Target: at most 1.5 (the agent adds at most 50 % to raw Zenoh's p50, which is about
+  0.15 ms one way on this machine).
+* age at use: ``neighbours[sender].age_ms``, how old the State is when the controller
+  uses it, averaged over each second (mean of the per-second means; max of the
+  per-second maxima). It includes waiting for the receiver's next tick (up to one
+  period, about half on average), so it is *not* comparable with the raw row: it is the
+  effective delay tau the consensus law sees.
+
+The machine's load average and CPU use are printed: on a shared 2-core machine other
+work perturbs every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import _agentbench_common as c
+import numpy as np
+
+TARGET_RATIO = 1.5
+HERE = Path(__file__).resolve().parent
+WORKER = HERE / "_agentbench_agent.py"
+
+
+def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
+    workdir = c.make_workdir("agentbench-latency-")
+    name = f"latbench{os.getpid()}"
+    cfg_path = workdir / "fleet.toml"
+    cfg_path.write_text(c.fleet_toml(name, 2, rate_hz))
+    prefix = f"fleet/{name}"
+    group = c.ProcGroup(workdir)
+    observer: c.DiagObserver | None = None
+    ids = ["r1", "r2"]
+    try:
+        c.log(f"workdir {workdir}; starting fleet emulate")
+        devices = c.start_emulator(group, cfg_path, duration_s + warmup_s + 180)
+        agent_ports = [c.free_port() for _ in ids]
+        raw_ports = [c.free_port() for _ in ids]
+        workers = []
+        for i, rid in enumerate(ids):
+            argv = [
+                sys.executable,
+                str(WORKER),
+                "--config",
+                str(cfg_path),
+                "--robot",
+                rid,
+                "--motor",
+                devices[rid]["motor"],
+                "--uwb",
+                devices[rid]["uwb"],
+                "--listen",
+                c.endpoint(agent_ports[i]),
+                "--raw-listen",
+                c.endpoint(raw_ports[i]),
+                "--raw-rate",
+                f"{rate_hz:g}",
+                "--duration",
+                f"{duration_s + warmup_s + 120:g}",  # a safety net against orphans
+            ]
+            for q in agent_ports[:i]:
+                argv += ["--connect", c.endpoint(q)]
+            for q in raw_ports[:i]:
+                argv += ["--raw-connect", c.endpoint(q)]
+            proc = group.spawn(rid, argv, stdout=True)
+            workers.append(proc)
+            c.wait_listening(agent_ports[i], proc.popen, 30.0)
+            c.wait_listening(raw_ports[i], proc.popen, 30.0)
+            c.log(f"  {rid} up (pid {proc.popen.pid})")
+        observer = c.DiagObserver(prefix, [c.endpoint(p) for p in agent_ports])
+
+        def ready(snap: dict[str, dict[str, Any]]) -> bool:
+            for rid in ids:
+                d = snap.get(rid)
+                if d is None or not d["safety"]["driving"]:
+                    return False
+                other = "r2" if rid == "r1" else "r1"
+                if d["neighbours"].get(other, {}).get("latency_ms", {}).get("p50") is None:
+                    return False
+            return True
+
+        c.log("waiting for both agents to drive, with latency samples")
+        if not observer.wait(ready, 40.0):
+            snap = observer.snapshot()
+            raise RuntimeError(
+                "agents not ready in 40 s: "
+                + "; ".join(f"{k}: {v['safety']}" for k, v in snap.items())
+                + "\n"
+                + "\n".join(p.tail() for p in workers)
+            )
+        time.sleep(warmup_s)
+        group.signal_all(signal.SIGUSR1, workers)
+        reset_wall_ns = time.time_ns()
+        load_start = c.load_average()
+        mark0 = c.cpu_mark(group.procs)
+        c.log(f"measuring {duration_s:g} s at {rate_hz:g} Hz (load average {load_start[0]:.2f})")
+        t_end = time.monotonic() + duration_s
+        while (left := t_end - time.monotonic()) > 0:
+            time.sleep(min(5.0, left))
+            c.log(f"  {max(0.0, t_end - time.monotonic()):.0f} s left")
+        end_wall_ns = time.time_ns()
+        mark1 = c.cpu_mark(group.procs)
+        load_end = c.load_average()
+        observer.wait(lambda s: all(rid in s and s[rid]["t_ns"] >= end_wall_ns for rid in ids), 3.0)
+        final = observer.snapshot()
+        series = {rid: observer.series(rid) for rid in ids}
+        c.log("stopping the workers")
+        group.stop(workers)
+        results = {p.name: c.read_json_stdout(p, 10.0) for p in workers}
+    finally:
+        if observer is not None:
+            observer.close()
+        group.stop_all()
+    group.remove_workdir()
+
+    rows: list[dict[str, Any]] = []
+    for receiver, sender in (("r2", "r1"), ("r1", "r2")):
+        res = results.get(receiver) or {}
+        raw_samples = (res.get("raw") or {}).get("latency_ms", {}).get(sender, [])
+        raw = c.percentiles(raw_samples)
+        nb = final.get(receiver, {}).get("neighbours", {}).get(sender, {})
+        lat = nb.get("latency_ms") or {}
+        # per-second age means/maxima from diags inside the window (after the reset second)
+        ages = [
+            d["neighbours"][sender]
+            for d in series[receiver]
+            if reset_wall_ns + 1e9 <= d["t_ns"] and sender in d.get("neighbours", {})
+        ]
+        age_means = [a["age_ms"] for a in ages if a.get("age_ms") is not None]
+        age_maxes = [a["age_max_ms"] for a in ages if a.get("age_max_ms") is not None]
+        ratio = (
+            lat["p50"] / raw["p50"]
+            if lat.get("p50") is not None and raw["p50"] not in (None, 0.0)
+            else None
+        )
+        off = nb.get("offset_ms")
+        # On one host the true offset is 0: the agent's figure minus the final offset
+        # estimate is its latency without the clock-sync error (approximately: the
+        # estimate can change during the window).
+        p50_no_off = lat["p50"] - off if lat.get("p50") is not None and off is not None else None
+        rows.append(
+            {
+                "direction": f"{sender}->{receiver}",
+                "agent_minus_offset_p50_ms": p50_no_off,
+                "ratio_p50_minus_offset": (
+                    p50_no_off / raw["p50"]
+                    if p50_no_off is not None and raw["p50"] not in (None, 0.0)
+                    else None
+                ),
+                "raw_ms": raw,
+                "agent_ms": {k: lat.get(k) for k in ("p50", "p99", "max")},
+                "ratio_p50": ratio,
+                "offset_ms": nb.get("offset_ms"),
+                "rtt_ms": nb.get("rtt_ms"),
+                "age_at_use_ms": {
+                    "seconds": len(age_means),
+                    "mean": float(np.mean(age_means)) if age_means else None,
+                    "max": float(np.max(age_maxes)) if age_maxes else None,
+                },
+            }
+        )
+    return {
+        "benchmark": "agent_latency",
+        "rate_hz": rate_hz,
+        "duration_s": duration_s,
+        "window_s": (end_wall_ns - reset_wall_ns) / 1e9,
+        "load_average_start": load_start,
+        "load_average_end": load_end,
+        "cpu": c.cpu_between(mark0, mark1),
+        "rows": rows,
+        "workers": results,
+        "python": platform.python_version(),
+        "ncpu": os.cpu_count(),
+    }
+
+
+def render(out: dict[str, Any]) -> bool:
+    print(
+        f"Python {out['python']}, {out['ncpu']} CPUs, {out['rate_hz']:g} Hz, "
+        f"window {out['window_s']:.1f} s, load average "
+        f"{out['load_average_start'][0]:.2f} -> {out['load_average_end'][0]:.2f}"
+    )
+    cpu = out["cpu"]
+    per = ", ".join(f"{k} {v:.2f}" for k, v in cpu["per_proc_cores"].items())
+    print(f"CPU in use: machine {cpu['machine_cores']:.2f} of {cpu['ncpu']} cores ({per})")
+    print(f"  {'one-way latency':<26} {'n':>6} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8}  note")
+    ok = True
+    for r in out["rows"]:
+        raw, ag, age = r["raw_ms"], r["agent_ms"], r["age_at_use_ms"]
+        d = r["direction"]
+        print(
+            f"  {'raw zenoh ' + d:<26} {raw['n']:>6} {c.fmt(raw['p50']):>8} "
+            f"{c.fmt(raw['p99']):>8} {c.fmt(raw['max']):>8}"
+        )
+        ratio = r["ratio_p50"]
+        verdict = "—" if ratio is None else f"{ratio:.2f}x raw p50"
+        print(
+            f"  {'agent ' + d:<26} {'diag':>6} {c.fmt(ag['p50']):>8} {c.fmt(ag['p99']):>8} "
+            f"{c.fmt(ag['max']):>8}  {verdict} (clock-sync offset {c.fmt(r['offset_ms'], 4)} ms)"
+        )
+        r2 = r["ratio_p50_minus_offset"]
+        print(
+            f"  {'  agent minus offset':<26} {'':>6} {c.fmt(r['agent_minus_offset_p50_ms']):>8} "
+            f"{'':>8} {'':>8}  "
+            + ("—" if r2 is None else f"{r2:.2f}x raw p50 (true offset is 0 on one host)")
+        )
+        print(
+            f"  {'age at use ' + d:<26} {str(age['seconds']) + ' s':>6} {c.fmt(age['mean']):>8} "
+            f"{'':>8} {c.fmt(age['max']):>8}  mean of 1 s means; includes the wait for the "
+            "tick, not comparable"
+        )
+        ok &= ratio is not None and ratio <= TARGET_RATIO
+    print(
+        f"target agent p50 <= {TARGET_RATIO:g} x raw p50, both directions: "
+        + ("met" if ok else "MISSED")
+    )
+    return ok
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--duration", type=float, default=20.0, help="measurement window, s")
+    p.add_argument("--rate", type=float, default=50.0, help="agent (and raw) rate, Hz")
+    p.add_argument("--warmup", type=float, default=1.0, help="s after both drive, before reset")
+    p.add_argument("--quick", action="store_true", help="smoke run: 6 s window")
+    p.add_argument("--json", metavar="OUT", help="write the rows and environment here")
+    args = p.parse_args(argv)
+    duration = 6.0 if args.quick else args.duration
+    c.sigterm_as_interrupt()
+    try:
+        out = run(duration, args.rate, args.warmup)
+    except KeyboardInterrupt:
+        c.log("interrupted; every process was stopped")
+        return 130
+    ok = render(out)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
