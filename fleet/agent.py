@@ -33,9 +33,10 @@ engaged, the motor link is lost or its encoder reports are older than
 ``motor_stale_s``, there is no position yet, the last UWB reading is older than
 ``uwb_stale_s``, a neighbour's clock offset is unknown, a neighbour's State is older than
 ``neighbour_stale_s``; and, until the robot has first moved, some robot of the fleet has
-not reported itself ready (``start_together``: each State carries ``ready``, true when
-none of the conditions before holds the sender; robots that started one by one would
-leave the formation drifting with the momentum the first ones built alone). The robot
+not reported itself ready, or the start the fleet agreed on has not come
+(``start_together``: each State carries ``ready``, true when none of the conditions
+before holds the sender, and ``go_ns``, the start it proposes; see
+``_Loop.fleet_reason``). The robot
 resumes by itself when the cause is gone, except for
 the e-stop, which only an operator releases (``release_estop``). Every hold and guard
 action is logged and counted (:class:`AgentStats`, and the diag message).
@@ -85,6 +86,8 @@ MAX_LINEAR_SPEED_MPS = 1.2  # the robot's top speed in its slowest direction
 K_HEADING = 2.0  # 1/s: heading-hold gain
 MAX_OMEGA = 1.0  # rad/s
 DIAG_PERIOD_S = 1.0
+SLIDE = 1.0  # fleet.safety's keep-right rule, so that robots in each other's way pass
+POSE_RATE_HZ = 10.0  # <prefix>/<id>/pose: every robot's position for everyone
 TIMING_WINDOW_S = 60.0
 
 # Hold reasons (the part before ":" in AgentStats.stop_reason; counted in reasons).
@@ -96,6 +99,7 @@ UWB_STALE = "uwb_stale"
 CLOCK_SYNC = "clock_sync"
 NEIGHBOUR_STALE = "neighbour_stale"
 WAITING_FOR_FLEET = "waiting_for_fleet"
+STARTING = "starting"  # the fleet is ready; the agreed start time has not come yet
 
 
 @dataclass
@@ -197,7 +201,10 @@ class Agent:
         self.stats = AgentStats()
         self._lock = threading.Lock()
         self._seen: dict[str, _Seen] = {}  # every other robot (separation)
-        self._seq = SeqFilter()  # old, duplicate and restarted senders (fleet.messages)
+        # old, duplicate and restarted senders (fleet.messages); the poses repeat some
+        # States' seqs, so they have a filter of their own
+        self._seq = SeqFilter()
+        self._seq_pose = SeqFilter()
         window = max(1, round(TIMING_WINDOW_S * cfg.fleet.rate_hz))
         self._periods = RingStats(window)
         self._nb = {j: _Neighbour(RingStats(window)) for j in self.links}
@@ -211,16 +218,26 @@ class Agent:
 
     # -- other robots' States (Zenoh threads) ----------------------------------------------
 
+    def _on_pose(self, state: State) -> None:
+        rx_mono = time.monotonic()
+        with self._lock:
+            if self._check_seq(self._seq_pose, state):
+                self._seen[state.id] = _Seen(state, rx_mono)
+
+    def _check_seq(self, seq: SeqFilter, state: State) -> bool:
+        verdict = seq.check_state(state)
+        if not verdict.accepted:
+            key = str(verdict)
+            self.stats.seq_drops[key] = self.stats.seq_drops.get(key, 0) + 1
+        return verdict.accepted
+
     def _on_state(self, state: State) -> None:
         rx_wall = self.clock_ns()
         rx_mono = time.monotonic()
         sync = self._clock_sync
         offset = None if sync is None else sync.offset_ns(state.id)
         with self._lock:
-            verdict = self._seq.check_state(state)
-            if not verdict.accepted:
-                key = str(verdict)
-                self.stats.seq_drops[key] = self.stats.seq_drops.get(key, 0) + 1
+            if not self._check_seq(self._seq, state):
                 return
             self._seen[state.id] = _Seen(state, rx_mono)
             nb = self._nb.get(state.id)
@@ -293,7 +310,9 @@ class Agent:
             bus = Bus(self.cfg.key_prefix, self.robot_id, self.zenoh_config, clock=self.clock_ns)
             bus.open()
             self._bus = bus
-            bus.subscribe_states(self._on_state, frozenset(self.cfg.robot_ids))
+            ids = frozenset(self.cfg.robot_ids)
+            bus.subscribe_states(self._on_state, ids, senders=self.links)
+            bus.subscribe_states(self._on_pose, ids, kind="pose")
             self._clock_sync = ClockSync(bus.ping, self.links).start()
             finished = _Loop(self, motor, poller, bus, info).run(stop, duration_s)
             estop = not finished
@@ -423,6 +442,13 @@ class _Loop:
         self.reconnects = motor.reconnects
         self.motor_lost = False
         self.armed = False  # start_together: every robot was seen ready once
+        self.ready = False  # nothing of this robot's own holds it (sent in its States)
+        self.go_mono: float | None = None  # the agreed start (monotonic s), once known
+        # Long enough for the earliest proposal to cross the graph (a hop per robot at
+        # most, each a link delay and two periods) before anyone starts.
+        worst = max((d.delay for d in agent.cfg.directed_links()), default=0.0)
+        self.start_delay_s = 0.3 + len(agent.cfg.robots) * (worst + 2.0 * agent.period_s)
+        self.pose_every = max(1, round(agent.cfg.fleet.rate_hz / POSE_RATE_HZ))
         self.seq = 0
         self.diag_seq = 0
 
@@ -442,7 +468,7 @@ class _Loop:
                 with a._lock:
                     a._periods.add(now - last_start)
             last_start = now
-            self.step(now)
+            self.step()
             a.stats.loops += 1
             if now >= next_diag:
                 next_diag += DIAG_PERIOD_S
@@ -507,11 +533,32 @@ class _Loop:
             return MOTOR_STALE
         return ""
 
-    def step(self, now: float) -> None:
+    def step(self) -> None:
         a, sf = self.a, self.a.safety
         self.sense()
-        reason = self.motor_reason(now)
+        # The estimate, the State's stamp and the control step share one instant, taken
+        # after sensing; the State goes out first, so its stamp is when it leaves (its
+        # "ready" is the last step's verdict: one period late, which only delays a start).
+        now = time.monotonic()
         est = None if not self.estimator.initialized else self.estimator.estimate(now)
+        if est is not None:
+            self.seq += 1
+            state = State(
+                a.robot_id,
+                self.seq,
+                round(now * 1e9) + a._wall_minus_mono_ns,
+                (float(est.x[0]), float(est.x[1])),
+                (float(est.v[0]), float(est.v[1])),
+                ready=self.ready,
+                go_ns=0 if self.go_mono is None else self.go_wall_ns(),
+            )
+            self.bus.publish_state(state)
+            # Until the fleet has started, every State is also a pose: the others wait
+            # for this one's "ready", and a 10 Hz pose would stagger their starts.
+            if not self.armed or self.seq % self.pose_every == 0:
+                self.bus.publish_state(state, pose=True)
+            a.stats.published += 1
+        reason = self.motor_reason(now)
         seen = a._snapshot()
         neighbours, nb_reason = a._neighbours(seen)
         if not reason:
@@ -527,20 +574,7 @@ class _Loop:
                     if s is None or now - s.t > sf.neighbour_stale_s:
                         reason = f"{NEIGHBOUR_STALE}:{j}"
                         break
-        if est is not None:
-            self.seq += 1
-            self.bus.publish_state(
-                State(
-                    a.robot_id,
-                    self.seq,
-                    # the estimate's own time, on the wall clock (not the moment of sending)
-                    round(now * 1e9) + a._wall_minus_mono_ns,
-                    (float(est.x[0]), float(est.x[1])),
-                    (float(est.v[0]), float(est.v[1])),
-                    ready=not reason,
-                )
-            )
-            a.stats.published += 1
+        self.ready = not reason
         if not reason and not self.armed:
             reason = self.fleet_reason(now, seen)
         if reason or est is None:
@@ -559,11 +593,17 @@ class _Loop:
             for rid, g in seen.items()
             if rid != a.robot_id and now - g.rx_mono <= sf.neighbour_stale_s
         ]
-        guarded = guard_velocity(out.v_cmd, est.x, a.fence, others, sf.min_separation, sf.max_accel)
+        guarded = guard_velocity(
+            out.v_cmd, est.x, a.fence, others, sf.min_separation, sf.max_accel, slide=SLIDE
+        )
         if guarded.actions:
             for action in guarded.actions:
                 a.stats.actions[action] = a.stats.actions.get(action, 0) + 1
-            # The command actually sent is the controller's state from here on.
+            # The command actually sent is the controller's state from here on (else it
+            # winds up against the wall or the other robot and the robots chatter in a
+            # jam). The price: what the guard takes away or adds (its keep-right slide)
+            # changes the fleet's total momentum, which the law conserves on a symmetric
+            # graph, so a fleet that had to dodge can end up drifting slowly.
             self.controller.v_cmd = guarded.v.copy()
         omega = max(-MAX_OMEGA, min(MAX_OMEGA, -K_HEADING * self.heading))
         wheels = limit_wheel_speeds(
@@ -572,10 +612,29 @@ class _Loop:
         self.send(*(float(w) for w in wheels))
 
     def fleet_reason(self, now: float, seen: dict[str, _Seen]) -> str:
-        """``start_together``: the first robot (config order) not yet seen ready, or ""
-        (and the robot is armed for the rest of the run)."""
+        """``start_together``: why this ready robot may not move yet, or "" (and it is
+        armed for the rest of the run).
+
+        Once every robot is seen ready, the robot proposes to start ``start_delay_s``
+        later; it adopts any earlier start an in-neighbour announces (``go_ns``, moved
+        onto our clock with that neighbour's offset) and announces its own choice in its
+        States, so the earliest proposal spreads through the graph and every robot
+        starts at the same instant (to the clock-offset error). Robots that started one
+        after the other would leave the formed-up fleet drifting with the momentum the
+        first ones built alone.
+        """
         a = self.a
-        if a.safety.start_together:
+        if not a.safety.start_together:
+            return self._arm()
+        sync = a._clock_sync
+        for j in a.links:
+            got = seen.get(j)
+            offset = None if sync is None else sync.offset_ns(j)
+            if got is not None and got.state.go_ns > 0 and offset is not None:
+                go = (got.state.go_ns - offset - a._wall_minus_mono_ns) / 1e9
+                if self.go_mono is None or go < self.go_mono:
+                    self.go_mono = go
+        if self.go_mono is None:
             for rid in a.cfg.robot_ids:
                 if rid == a.robot_id:
                     continue
@@ -583,8 +642,19 @@ class _Loop:
                 stale = got is None or now - got.rx_mono > a.safety.neighbour_stale_s
                 if stale or got is None or not got.state.ready:
                     return f"{WAITING_FOR_FLEET}:{rid}"
+            self.go_mono = now + self.start_delay_s
+            log.info("%s: the fleet is ready; starting in %.2f s", a.robot_id, self.start_delay_s)
+        if now < self.go_mono:
+            return STARTING
+        return self._arm()
+
+    def go_wall_ns(self) -> int:
+        assert self.go_mono is not None
+        return round(self.go_mono * 1e9) + self.a._wall_minus_mono_ns
+
+    def _arm(self) -> str:
         self.armed = True
-        log.info("%s: the fleet is ready", a.robot_id)
+        log.info("%s: moving", self.a.robot_id)
         return ""
 
     def hold(self, reason: str) -> None:

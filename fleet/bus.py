@@ -3,8 +3,11 @@
 ``/work/shared/DESIGN.md`` ("Data flow on one robot", "Key expressions") fixes
 the layout; this module only wires it to Zenoh::
 
-    <prefix>/<id>/state     a declared publisher (Bus.publish_state); every agent
-                            subscribes to <prefix>/*/state (Bus.subscribe_states)
+    <prefix>/<id>/state     a declared publisher (Bus.publish_state); an agent
+                            subscribes to its in-neighbours' (Bus.subscribe_states)
+    <prefix>/<id>/pose      the same States at ~10 Hz, which every agent subscribes
+                            to (separation, fleet readiness) and tools watch
+    <prefix>/<id>/diag      diagnostics once a second (fleet.diag)
     <prefix>/<id>/ping      a queryable answering PingQuery with PingReply
                             (t2 on receipt, t3 just before replying; Bus.ping asks)
     <prefix>/<id>/alive     a liveliness token, held while the Bus is open
@@ -28,10 +31,10 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence, Set
+from collections.abc import Callable, Iterable, Sequence, Set
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, Literal, Self
 
 import zenoh
 
@@ -53,6 +56,7 @@ from fleet.messages import (
     encode_state,
     ping_delay_offset_ns,
     ping_key,
+    pose_key,
     robot_of_key,
     state_key,
 )
@@ -158,6 +162,7 @@ class Bus:
         self._session: zenoh.Session | None = None
         self._publisher: zenoh.Publisher | None = None
         self._diag_publisher: zenoh.Publisher | None = None
+        self._pose_publisher: zenoh.Publisher | None = None
         self._declared: list[Any] = []  # subscribers, queryables, tokens, for close()
         self._lock = threading.Lock()
         self._drops: dict[str, int] = {}
@@ -177,6 +182,7 @@ class Bus:
         try:
             self._publisher = session.declare_publisher(self._state_key)
             self._diag_publisher = session.declare_publisher(diag_key(self.prefix, self.robot_id))
+            self._pose_publisher = session.declare_publisher(pose_key(self.prefix, self.robot_id))
             self._declared.append(
                 session.declare_queryable(ping_key(self.prefix, self.robot_id), self._on_ping)
             )
@@ -195,8 +201,9 @@ class Bus:
             return
         publisher, self._publisher = self._publisher, None
         diag, self._diag_publisher = self._diag_publisher, None
+        pose, self._pose_publisher = self._pose_publisher, None
         declared, self._declared = self._declared, []
-        for entity in [*reversed(declared), publisher, diag]:
+        for entity in [*reversed(declared), publisher, diag, pose]:
             if entity is not None:
                 try:
                     entity.undeclare()
@@ -226,14 +233,16 @@ class Bus:
 
     # -- states ------------------------------------------------------------------------
 
-    def publish_state(self, state: State) -> None:
-        """Publish one of this robot's States; another robot's id raises ``ValueError``,
-        a non-finite number :class:`~fleet.messages.WireError`."""
-        if self._publisher is None:
+    def publish_state(self, state: State, *, pose: bool = False) -> None:
+        """Publish one of this robot's States (``pose``: on its pose key instead);
+        another robot's id raises ``ValueError``, a non-finite number
+        :class:`~fleet.messages.WireError`."""
+        publisher = self._pose_publisher if pose else self._publisher
+        if publisher is None:
             raise RuntimeError("bus not open")
         if state.id != self.robot_id:
             raise ValueError(f"state of {state.id!r} published by robot {self.robot_id!r}")
-        self._publisher.put(encode_state(state))
+        publisher.put(encode_state(state))
 
     def subscribe_states(
         self,
@@ -241,8 +250,13 @@ class Bus:
         known_ids: Set[str] | None,
         *,
         include_self: bool = False,
+        senders: Iterable[str] | None = None,
+        kind: Literal["state", "pose"] = "state",
     ) -> None:
-        """Call ``callback(state)`` for every valid State on ``<prefix>/*/state``.
+        """Call ``callback(state)`` for every valid State on ``<prefix>/*/<kind>``, or
+        only on the keys of ``senders`` (an agent needs its in-neighbours' full-rate
+        States, and everyone's 10 Hz poses: subscribing to every robot's States costs
+        every agent ~60 us of CPU per message, which grows with the square of the fleet).
 
         A sample is dropped, and counted in :meth:`drops`, when its payload fails
         :func:`~fleet.messages.decode_state` (counted by ``WireError.reason``, so
@@ -259,7 +273,7 @@ class Bus:
 
         def on_sample(sample: zenoh.Sample) -> None:
             found = robot_of_key(self.prefix, str(sample.key_expr))
-            if found is None or found[1] != "state" or sample.kind != zenoh.SampleKind.PUT:
+            if found is None or found[1] != kind or sample.kind != zenoh.SampleKind.PUT:
                 self._count(self._drops, NOT_A_STATE_KEY)
                 return
             sender = found[0]
@@ -281,7 +295,14 @@ class Bus:
                 log.exception("state callback failed")
                 self._count(self._drops, CALLBACK_ERROR)
 
-        self._declared.append(session.declare_subscriber(f"{self.prefix}/*/state", on_sample))
+        if senders is None:
+            keys = [f"{self.prefix}/*/{kind}"]
+        else:
+            keys = [
+                (state_key if kind == "state" else pose_key)(self.prefix, s) for s in senders
+            ]
+        for key in keys:
+            self._declared.append(session.declare_subscriber(key, on_sample))
 
     def publish_diag(self, payload: bytes) -> None:
         """Publish this robot's diagnostics (an encoded :mod:`fleet.diag` map)."""

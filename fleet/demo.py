@@ -241,7 +241,8 @@ def run_demo(
             gossip_scouting=False,
         )
         bus = Bus(cfg.key_prefix, None, zconf).open()
-        bus.subscribe_states(obs.on_state, frozenset(cfg.robot_ids), include_self=True)
+        # the 10 Hz poses: enough for a view, and no load on the agents' full-rate States
+        bus.subscribe_states(obs.on_state, frozenset(cfg.robot_ids), kind="pose")
         bus.subscribe_diag(obs.on_diag)
         _wait_alive(bus, fleet, cfg, progress)
         fleet.write_endpoints()

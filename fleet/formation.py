@@ -172,21 +172,25 @@ def ring_config(
         )
         if all(math.dist(p, q) >= _MIN_SPACING_M for q in starts):
             starts.append(p)
-    # Robot k takes the k-th start by angle around the starts' centroid, the same order
-    # as the offsets on the circle, so that few paths cross on the way to formation.
-    cx = sum(p[0] for p in starts) / n
-    cy = sum(p[1] for p in starts) / n
-    starts.sort(key=lambda p: math.atan2(p[1] - cy, p[0] - cx))
-    robots = []
-    for k in range(n):
-        a = 2.0 * math.pi * k / n
-        robots.append(
-            {
-                "id": f"r{k + 1}",
-                "offset": [round(radius * math.cos(a), 4), round(radius * math.sin(a), 4)],
-                "start": [starts[k][0], starts[k][1]],
-            }
-        )
+    offsets = [
+        (round(radius * math.cos(2.0 * math.pi * k / n), 4),
+         round(radius * math.sin(2.0 * math.pi * k / n), 4))
+        for k in range(n)
+    ]
+    # Robot k (offset k on the circle) takes the start that minimises the total squared
+    # distance to the formation around the starts' centroid: such an assignment has no
+    # two straight paths crossing, so robots seldom meet on the way and the separation
+    # guard (which the consensus model does not have) seldom acts.
+    from scipy.optimize import linear_sum_assignment
+
+    centre = np.mean(np.array(starts), axis=0)
+    goals = np.array(offsets) + centre
+    cost = ((goals[:, None, :] - np.array(starts)[None, :, :]) ** 2).sum(axis=2)
+    _rows, cols = linear_sum_assignment(cost)
+    robots = [
+        {"id": f"r{k + 1}", "offset": list(offsets[k]), "start": list(starts[int(cols[k])])}
+        for k in range(n)
+    ]
     links = [
         {"from": f"r{k + 1}", "to": f"r{(k + 1) % n + 1}", "delay": delay_s, "both_ways": True}
         for k in range(n if n > 2 else 1)

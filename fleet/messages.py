@@ -78,6 +78,7 @@ __all__ = [
     "encode_state",
     "ping_delay_offset_ns",
     "ping_key",
+    "pose_key",
     "robot_of_key",
     "state_key",
     "survey_key",
@@ -91,7 +92,7 @@ and nesting depth inside, so a hostile payload cannot make the decoder allocate.
 _INT64_MAX: Final = 2**63 - 1  # int64 ns reach the year 2262; seq never wraps in practice
 _ID_PATTERN: Final = r"^[a-z0-9_-]{1,32}$"
 _ID_RE: Final = re.compile(r"[a-z0-9_-]{1,32}")
-_KEY_SUFFIXES: Final = ("state", "ping", "survey", "diag", "alive")
+_KEY_SUFFIXES: Final = ("state", "pose", "ping", "survey", "diag", "alive")
 
 
 class Reason(enum.StrEnum):
@@ -142,6 +143,9 @@ class State:
     # Optional on the wire (absent = True): the sender could drive, nothing of its own
     # holds it. Agents start moving together once every robot of the fleet is ready.
     ready: bool = True
+    # Optional (absent = 0, none): when the sender starts, or started, to move, on its
+    # own clock; the fleet agrees on the earliest so that everyone starts together.
+    go_ns: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -182,6 +186,7 @@ def encode_state(state: State) -> bytes:
             "pos": [float(x), float(y)],
             "vel": [float(vx), float(vy)],
             "ready": bool(state.ready),
+            "go_ns": state.go_ns,
         }
     )
     return packed
@@ -221,6 +226,7 @@ class _StateWire(BaseModel):
     pos: _Vec2
     vel: _Vec2
     ready: Annotated[bool, Strict()] = True
+    go_ns: _Count = 0
 
 
 class _PingQueryWire(BaseModel):
@@ -293,6 +299,7 @@ def decode_state(data: bytes | bytearray | memoryview, known_ids: Set[str] | Non
         pos=(float(m.pos[0]), float(m.pos[1])),
         vel=(float(m.vel[0]), float(m.vel[1])),
         ready=m.ready,
+        go_ns=m.go_ns,
     )
 
 
@@ -433,6 +440,11 @@ def _robot_key(prefix: str, robot_id: str, suffix: str) -> str:
 def state_key(prefix: str, robot_id: str) -> str:
     """``<prefix>/<id>/state``: where a robot publishes its States."""
     return _robot_key(prefix, robot_id, "state")
+
+
+def pose_key(prefix: str, robot_id: str) -> str:
+    """``<prefix>/<id>/pose``: a robot's States again, at about 10 Hz, for everyone."""
+    return _robot_key(prefix, robot_id, "pose")
 
 
 def ping_key(prefix: str, robot_id: str) -> str:

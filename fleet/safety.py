@@ -84,11 +84,15 @@ def guard_velocity(
     others: Iterable[FloatArray],
     min_separation: float,
     brake_accel: float,
+    slide: float = 0.0,
 ) -> Guarded:
     """``v`` (m/s, world frame) limited for a robot at ``pos`` (see the module doc).
 
     ``others`` are the positions of the other robots; ``min_separation`` 0 turns the
-    separation rule off, ``fence`` None the geofence.
+    separation rule off, ``fence`` None the geofence. ``slide``: the closing speed the
+    separation rule takes away is given back this many times over, turned 90 degrees
+    clockwise from the direction to the other robot (a "keep right" rule: two robots
+    that would stop nose to nose instead turn around each other and pass).
     """
     out = np.array(v, dtype=float)
     actions: set[str] = set()
@@ -97,6 +101,7 @@ def guard_velocity(
     # Each rule is a half-plane (or a box) of allowed velocities, and zero is in all of
     # them, so cycling through projections onto them converges; after a bounded number
     # of passes whatever still breaks a rule is replaced by zero, the always-safe answer.
+    slid = False
     for _ in range(_PASSES):
         changed = False
         if min_separation > 0.0:
@@ -114,7 +119,12 @@ def guard_velocity(
                 closing = -float(out @ away)
                 allowed = _brake_speed(d - min_separation, brake_accel)
                 if closing > allowed + _EPS:
-                    out += (closing - allowed) * away
+                    removed = closing - allowed
+                    out += removed * away
+                    if slide > 0.0 and not slid:
+                        # toward the other robot is -away; its right is (-away_y, away_x)
+                        out += slide * removed * np.array([-away[1], away[0]])
+                        slid = True  # once per call: later passes only enforce the caps
                     actions.add(SEPARATION)
                     changed = True
         if fence is not None:

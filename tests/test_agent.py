@@ -235,7 +235,8 @@ def _hostile_payloads(prefix: str) -> list[tuple[str, bytes, str]]:
         (key, pack({**far, "vel": [float("inf"), 0.0]}), "non_finite"),
         (key, pack({**far, "seq": -1}), "out_of_range"),
         (key, pack({**far, "id": "R2!"}), "bad_id"),
-        (f"{prefix}/zz/state", pack({**far, "id": "zz"}), "unknown_robot"),
+        # on the pose key: r1 subscribes to r2's States only, but to everyone's poses
+        (f"{prefix}/zz/pose", pack({**far, "id": "zz"}), "unknown_robot"),
         (key, pack({**far, "id": "r1"}), "key_mismatch"),
         (key, b"\x00" * 100_000, "too_large"),
         # valid, but from before r2's run began (older stamp, lower seq): old

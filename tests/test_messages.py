@@ -45,7 +45,7 @@ counts = st.integers(0, INT64_MAX)
 reals = st.floats(allow_nan=False, allow_infinity=False)
 vec2 = st.tuples(reals, reals)
 states = st.builds(
-    State, id=ids, seq=counts, t_ns=counts, pos=vec2, vel=vec2, ready=st.booleans()
+    State, id=ids, seq=counts, t_ns=counts, pos=vec2, vel=vec2, ready=st.booleans(), go_ns=counts
 )
 
 
@@ -91,7 +91,7 @@ def test_layout_is_the_design_one() -> None:
     raw = msgpack.unpackb(encode_state(state))
     design = {"id": "r1", "seq": 7, "t_ns": 123, "pos": [1.0, 2.0], "vel": [0.5, -0.25]}
     # DESIGN.md's keys keep their meaning; "ready" is an added key, optional on decode.
-    assert raw == {**design, "ready": True}
+    assert raw == {**design, "ready": True, "go_ns": 0}
     assert decode_state(msgpack.packb(design)) == state
     held = State("r1", 7, 123, (1.0, 2.0), (0.5, -0.25), ready=False)
     assert msgpack.unpackb(encode_state(held))["ready"] is False

@@ -278,3 +278,19 @@ def test_guarded_velocity_never_brakes_past_the_fence(x, y, vx, vy, brake, other
         stop = float(pos[axis]) + math.copysign(v * v / (2.0 * brake), v)
         slack = 1e-9 + abs(v) * 1e-9 / brake
         assert FENCE_BOX.lo[axis] - slack <= stop <= FENCE_BOX.hi[axis] + slack
+
+
+def test_slide_turns_the_removed_closing_speed_to_the_right() -> None:
+    # Head-on at d = 0.3 = min_sep: the cap is 0, so the whole closing speed 0.5 is taken
+    # away and, with slide = 1, given back turned 90 degrees clockwise from the direction
+    # to the other robot (+x): to -y. The other robot, seeing this one at -x, slides +y:
+    # the two turn around each other instead of stopping nose to nose. (1e-7: 1.3 - 1.0
+    # is a hair over 0.3 in floats, which leaves a cap of ~1e-8 m/s.)
+    pos, other = vec(1.0, 1.0), vec(1.3, 1.0)
+    g = guard_velocity(vec(0.5, 0.0), pos, None, [other], 0.3, 1.0, slide=1.0)
+    assert g.v == pytest.approx([0.0, -0.5], abs=1e-7)
+    h = guard_velocity(vec(-0.5, 0.0), other, None, [pos], 0.3, 1.0, slide=1.0)
+    assert h.v == pytest.approx([0.0, 0.5], abs=1e-7)
+    # slide 0 (the default) only stops
+    z = guard_velocity(vec(0.5, 0.0), pos, None, [other], 0.3, 1.0)
+    assert z.v == pytest.approx([0.0, 0.0], abs=1e-7)
