@@ -64,7 +64,7 @@ from firmware_iface.motor import MotorBoard, Received
 from firmware_iface.motor_messages import EncoderReport
 from firmware_iface.uwb import Reading, UwbPoller, UwbTag
 from fleet.bus import Bus
-from fleet.clock_sync import ClockSync
+from fleet.clock_sync import ClockSync, wall_minus_monotonic_ns
 from fleet.config import FleetConfig
 from fleet.controller import ConsensusController, ControllerParams, Link, TimedState
 from fleet.diag import RingStats, encode_diag, percentiles_ms
@@ -86,6 +86,7 @@ MAX_LINEAR_SPEED_MPS = 1.2  # the robot's top speed in its slowest direction
 K_HEADING = 2.0  # 1/s: heading-hold gain
 MAX_OMEGA = 1.0  # rad/s
 DIAG_PERIOD_S = 1.0
+GUARD_LOG_S = 5.0
 SLIDE = 1.0  # fleet.safety's keep-right rule, so that robots in each other's way pass
 POSE_RATE_HZ = 10.0  # <prefix>/<id>/pose: every robot's position for everyone
 TIMING_WINDOW_S = 60.0
@@ -210,7 +211,7 @@ class Agent:
         self._nb = {j: _Neighbour(RingStats(window)) for j in self.links}
         self._clock_sync: ClockSync | None = None
         self._bus: Bus | None = None
-        self._wall_minus_mono_ns = self.clock_ns() - time.monotonic_ns()
+        self._wall_minus_mono_ns = wall_minus_monotonic_ns(self.clock_ns)
 
     def clock_ns(self) -> int:
         """This robot's wall clock (ns since the epoch, plus ``clock_offset_ns``)."""
@@ -444,6 +445,8 @@ class _Loop:
         self.armed = False  # start_together: every robot was seen ready once
         self.ready = False  # nothing of this robot's own holds it (sent in its States)
         self.go_mono: float | None = None  # the agreed start (monotonic s), once known
+        self.guarding: frozenset[str] = frozenset()  # guard rules acting in the last step
+        self.guard_logged: dict[str, float] = {}
         # Long enough for the earliest proposal to cross the graph (a hop per robot at
         # most, each a link delay and two periods) before anyone starts.
         worst = max((d.delay for d in agent.cfg.directed_links()), default=0.0)
@@ -596,6 +599,15 @@ class _Loop:
         guarded = guard_velocity(
             out.v_cmd, est.x, a.fence, others, sf.min_separation, sf.max_accel, slide=SLIDE
         )
+        for action in guarded.actions - self.guarding:
+            # an episode's first step, at most one line per rule per GUARD_LOG_S
+            if now - self.guard_logged.get(action, -math.inf) >= GUARD_LOG_S:
+                self.guard_logged[action] = now
+                log.warning(
+                    "%s: %s guard acting (nearest robot %.2f m; %d steps so far)",
+                    a.robot_id, action, guarded.nearest_m, a.stats.actions.get(action, 0),
+                )
+        self.guarding = guarded.actions
         if guarded.actions:
             for action in guarded.actions:
                 a.stats.actions[action] = a.stats.actions.get(action, 0) + 1

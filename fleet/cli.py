@@ -583,6 +583,14 @@ def cmd_agent(args: argparse.Namespace) -> int:
             "robots",
             f"no robot {args.robot!r}; the robots are {', '.join(cfg.robot_ids)}",
         )
+    import logging
+
+    # The agent's log is its record of every hold, guard action and e-stop.
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
     try:
         zconf = zenoh_config(
             cfg.zenoh,

@@ -18,11 +18,27 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-__all__ = ["ClockSync", "OffsetEstimate", "OffsetFilter"]
+__all__ = ["ClockSync", "OffsetEstimate", "OffsetFilter", "wall_minus_monotonic_ns"]
 
 log = logging.getLogger(__name__)
 
 Pinger = Callable[[str, float], "tuple[float, float] | None"]
+
+
+def wall_minus_monotonic_ns(clock: Callable[[], int] = time.time_ns, tries: int = 50) -> int:
+    """``clock() - time.monotonic_ns()``, read so that a preemption between the two reads
+    cannot bias it: the monotonic read is bracketed by two wall reads, and the tightest
+    of ``tries`` brackets wins. (A single pair of reads is off by up to the length of a
+    preemption: 0.2 ms was seen on this project's CI VMs, in every State's stamp.)"""
+    best: tuple[int, int] | None = None
+    for _ in range(tries):
+        w0 = clock()
+        m = time.monotonic_ns()
+        w1 = clock()
+        if best is None or w1 - w0 < best[0]:
+            best = (w1 - w0, (w0 + w1) // 2 - m)
+    assert best is not None
+    return best[1]
 
 
 @dataclass(frozen=True, slots=True)

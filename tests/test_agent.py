@@ -290,11 +290,73 @@ def test_hostile_payloads_are_dropped_counted_and_do_not_move_the_robot() -> Non
             want[reason] = want.get(reason, 0) + 20
         got = {k: drops.get(k, 0) - before_drops.get(k, 0) for k in want}
         print(f"drops: {got}; r1 moved {np.linalg.norm(after_pos - before_pos) * 100:.1f} cm")
-        assert got == want
-        assert r1.stats.stop_reason == ""  # still driving on r2's real States
+        # A replay is a duplicate, or old if r2's next State got to r1 first (this
+        # process also runs the world and both agents, so a callback can lag 20 ms).
+        duplicate, old = got.pop("duplicate"), got.pop("old")
+        assert duplicate + old == want.pop("duplicate") + want.pop("old"), (duplicate, old)
+        assert duplicate >= 10, (duplicate, old)
+        assert got == want, (got, want)
+        assert r1.stats.stop_reason == "", r1.stats  # still driving on r2's real States
         # In formation from the start, r1 only answers UWB noise: a few mm. One accepted
         # payload 2 m away would pull it at the speed limit for a period or more.
         assert np.linalg.norm(after_pos - before_pos) < 0.03
+
+
+@pytest.mark.timeout(90)
+def test_lost_motor_board_or_uwb_tag_holds_the_robot_until_it_returns() -> None:
+    """The board unplugged (the pty and its path vanish), then plugged back in; the tag
+    silent, then answering again. Each time the robot holds, counts the reason, and
+    drives again by itself once the device is back."""
+    robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
+    with _fleet(robots) as fleet:
+        r1 = fleet.agents["r1"]
+        assert _wait(lambda: not r1.stats.stopped, 15.0)
+        board = fleet.emu.boards["r1"]
+        board.unplug()
+        assert _wait(lambda: r1.stats.stopped, 2.0)
+        assert r1.stats.stop_reason.split(":")[0] in ("motor_lost", "motor_stale")
+        time.sleep(0.5)
+        board.replug()
+        assert _wait(lambda: not r1.stats.stopped, 10.0), r1.stats.stop_reason
+        assert r1.stats.reconfigures >= 1  # a replugged board is configured again
+        tag = fleet.emu.tags["r1"]
+        tag.freeze()
+        assert _wait(lambda: r1.stats.stop_reason == "uwb_stale", 3.0), r1.stats.stop_reason
+        tag.thaw()
+        assert _wait(lambda: not r1.stats.stopped, 5.0), r1.stats.stop_reason
+        reasons = dict(r1.stats.reasons)
+        print(f"r1 holds by reason: {reasons}")
+        assert reasons.get("uwb_stale") == 1
+        assert reasons.get("motor_lost", 0) + reasons.get("motor_stale", 0) >= 1
+
+
+@pytest.mark.timeout(60)
+def test_an_unhandled_error_engages_the_estop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A bug in the loop (here: the controller raises) ends the run with the board's
+    e-stop engaged, and the error reaches the caller."""
+    from fleet.controller import ConsensusController
+
+    robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
+    with _fleet(robots) as fleet:
+        r1 = fleet.agents["r1"]
+        assert _wait(lambda: not r1.stats.stopped, 15.0)
+        assert not fleet.emu.boards["r1"].estopped
+
+        def broken(*args: object, **kwargs: object) -> None:
+            raise RuntimeError("controller bug")
+
+        monkeypatch.setattr(ConsensusController, "step", broken)
+        assert _wait(lambda: "r1" in fleet.errors, 5.0)
+        assert _wait(lambda: fleet.emu.boards["r1"].estopped, 2.0)
+        assert r1.stats.estop_engaged
+        assert np.max(np.abs(fleet.emu.world.wheel_setpoints(0))) == 0.0
+        # r2 runs the same class and crashes too; the fixture's check that no agent
+        # raised is for the other tests
+        assert _wait(lambda: set(fleet.errors) == {"r1", "r2"}, 5.0)
+        assert all(isinstance(e, RuntimeError) for e in fleet.errors.values())
+        monkeypatch.undo()
+        fleet.errors.clear()
+        fleet.stop("r1")
 
 
 AGENT_CONFIG = """
