@@ -303,7 +303,6 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument(
         "--delay",
         type=_non_negative,
-        default=0.05,
         metavar="S",
         help="with --robots: the delay of every link (s, default 0.05)",
     )
@@ -651,9 +650,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from fleet.demo import run_demo
     from fleet.formation import ring_config
 
+    if args.delay is not None and args.robots is None:
+        raise ConfigError("--delay", "", "applies to --robots only; a --config file has its own")
     if args.robots is not None:
         try:
-            cfg = ring_config(args.robots, seed=args.seed, delay_s=args.delay)
+            cfg = ring_config(
+                args.robots, seed=args.seed, delay_s=0.05 if args.delay is None else args.delay
+            )
         except ValueError as exc:
             raise ConfigError("--robots", "", str(exc)) from None
         source = f"ring of {args.robots}"
@@ -671,8 +674,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
         run_dir = Path("runs") / stamp
     if run_dir.exists() and not run_dir.is_dir():
         raise FleetError(f"--out {run_dir}: exists and is not a directory; give a directory")
-    summary = run_demo(cfg, run_dir=run_dir, duration_s=args.duration, seed=args.seed,
-                       source=source)
+    import signal
+
+    def on_term(signum: int, frame: object) -> None:
+        # SIGTERM ends the run as Ctrl-C does: agents first, then the emulator, summary kept
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        summary = run_demo(
+            cfg, run_dir=run_dir, duration_s=args.duration, seed=args.seed, source=source
+        )
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if args.json:
         print(json.dumps(summary))
     if summary["interrupted"]:

@@ -298,3 +298,28 @@ def test_ctrl_c_stops_everything_and_keeps_the_summary(tmp_path: Path) -> None:
         log = (run_dir / "logs" / f"agent-{rid}.log").read_text()
         assert "e-stop engaged" in log, log[-500:]
     _assert_cleaned_up(run_dir)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--robots", "1"], "at least 2"),
+        (["--robots", "40"], "at most 20"),
+        (["--config", "examples/paper_physical.toml", "--delay", "0.1"], "--robots only"),
+        (["--config", "nope.toml"], "no such file"),
+        (["--robots", "4", "--config", "examples/paper_physical.toml"], "not allowed"),
+    ],
+)
+def test_demo_refuses_bad_usage_in_one_line(args: list[str], needle: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "fleet.cli", "demo", *args],
+        capture_output=True,
+        text=True,
+        timeout=50,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
