@@ -439,6 +439,18 @@ class FleetConfig(BaseModel):
                         i,
                     )
                 seen[pair] = origin
+        (x0, y0), (x1, y1) = self.room
+        margin = self.safety.fence_margin
+        if not (x1 - x0 > 2 * margin and y1 - y0 > 2 * margin):
+            given = self.safety.room is not None
+            where = "the [safety] room" if given else "the anchors' footprint"
+            raise _fail(
+                f"a fence margin of {margin!r} m leaves nothing of {where} "
+                f"[{x0:g}, {x1:g}] x [{y0:g}, {y1:g}]; make fence_margin smaller"
+                + ("" if given else " or give [safety] room"),
+                "safety",
+                "fence_margin",
+            )
         return self
 
     @property

@@ -333,6 +333,24 @@ REJECTIONS = [
         "zenoh.listen[1]",
         ["not a Zenoh endpoint", "tcp/127.0.0.1:7447"],
     ),
+    # safety
+    (MINIMAL + "[safety]\nmax_speed = 3.0\n", "safety.max_speed", ["1.2"]),
+    (MINIMAL + "[safety]\nmin_separation = -0.1\n", "safety.min_separation", ["0"]),
+    (MINIMAL + "[safety]\nbrake = 1.0\n", "safety.brake", []),
+    (MINIMAL + "[safety]\nstart_together = 1\n", "safety.start_together", []),
+    (MINIMAL + "[safety]\nroom = [[2, 0], [1, 5]]\n", "safety.room", ["is empty"]),
+    (
+        MINIMAL + "[safety]\nroom = [[0, 0], [1, 5]]\nfence_margin = 0.5\n",
+        "safety.fence_margin",
+        ["leaves nothing of the [safety] room", "fence_margin smaller"],
+    ),
+    (
+        MINIMAL
+        + '[uwb]\nanchors = [{id = "a", pos = [0, 0, 2]}, {id = "b", pos = [0, 3, 2]},'
+        + ' {id = "c", pos = [0, 5, 2]}]\n',
+        "safety.fence_margin",
+        ["anchors' footprint", "give [safety] room"],
+    ),
 ]
 
 
