@@ -350,6 +350,7 @@ def _finish(
     measured = {
         (lk["from"], lk["to"]): lk["age_ms"] / 1e3 for lk in links if lk["age_ms"] is not None
     }
+    measured_verdict = _verdict_for(cfg, measured)
     model = simulate_like(cfg, traj, measured)
     model_rms = None
     model_diverged = False
@@ -404,12 +405,41 @@ def _finish(
         "interrupted": interrupted,
         "model_rms_m": model_rms,
         "model_diverged": model_diverged,
+        # fleet analyze's verdict for the ages the controllers actually saw
+        "measured_delays_verdict": measured_verdict,
         "links": links,
         "per_robot": robots,
     }
     (fleet.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     _print_summary(summary, err)
     return summary
+
+
+def _verdict_for(
+    cfg: FleetConfig, ages: dict[tuple[str, str], float]
+) -> dict[str, Any] | None:
+    """``fleet analyze``'s ``delays`` verdict with each link's delay replaced by the age
+    at use its receiver measured (links without a measurement keep their delay)."""
+    from fleet.analysis import analyze
+    from fleet.config import Link
+
+    if not ages:
+        return None
+    links = tuple(
+        Link.model_validate(
+            {"from": d.source, "to": d.target, "weight": d.weight,
+             "delay": ages.get((d.source, d.target), d.delay)}
+        )
+        for d in cfg.directed_links()
+    )
+    try:
+        verdict = analyze(cfg.model_copy(update={"links": links})).get("delays")
+    except FleetError:
+        return None
+    if not isinstance(verdict, dict):
+        return None
+    keep = ("stable", "rightmost_real", "delay_scale_margin")
+    return {k: verdict.get(k) for k in keep}
 
 
 def _round(value: float | None, digits: int = 4) -> float | None:
@@ -445,4 +475,13 @@ def _print_summary(summary: dict[str, Any], err: Console) -> None:
             "-" if lk["age_ms"] is None else f"{lk['age_ms']:.1f}",
         )
     err.print(t)
+    v = summary.get("measured_delays_verdict")
+    if v:
+        margin = v.get("delay_scale_margin")
+        err.print(
+            "verdict for the measured ages: "
+            + ("[green]stable[/]" if v.get("stable") else "[red]not stable[/]")
+            + ("" if margin is None else f", every age may grow x{margin:.2f}"),
+            highlight=False,
+        )
     err.print(f"plot: {summary['plot']}   run: {summary['run_dir']}", highlight=False)

@@ -181,6 +181,10 @@ def test_fleet_demo_default_converges_and_measures_its_links(tmp_path: Path) -> 
         assert want - 0.5 <= link["latency_ms"] < want + 2.0, link
         # the age at use adds up to one control period (20 ms) and the estimate's age
         assert link["latency_ms"] <= link["age_ms"] < link["latency_ms"] + 25.0, link
+    # The verdict on the ages the controllers saw (delay + up to a period): still stable
+    # (the configured delays have a margin of x2.22).
+    verdict = summary["measured_delays_verdict"]
+    assert verdict["stable"] is True and verdict["delay_scale_margin"] > 1.5, verdict
     for robot in summary["per_robot"].values():
         assert robot["exit_code"] == 0
         assert robot["state"] == "driving"
@@ -226,6 +230,7 @@ def test_delays_above_the_margin_do_not_converge_and_stay_inside(tmp_path: Path)
     assert configured_delays_stable(analyze(cfg)) is False
     summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=20.0, console=_quiet())
     assert summary["converged"] is False
+    assert summary["measured_delays_verdict"]["stable"] is False
     traj = read_truth(tmp_path / "run" / "truth.jsonl", cfg.robot_ids)
     (x0, y0), (x1, y1) = cfg.room
     margin = cfg.safety.fence_margin
