@@ -65,7 +65,7 @@ from firmware_iface.motor_messages import EncoderReport
 from firmware_iface.uwb import Reading, UwbPoller, UwbTag
 from fleet.bus import Bus
 from fleet.clock_sync import ClockSync, wall_minus_monotonic_ns
-from fleet.config import FleetConfig
+from fleet.config import SIM_DEVICE, FleetConfig
 from fleet.controller import ConsensusController, ControllerParams, Link, TimedState
 from fleet.diag import RingStats, encode_diag, percentiles_ms
 from fleet.errors import FleetError
@@ -78,7 +78,6 @@ __all__ = ["WATCHDOG_MS", "Agent", "AgentStats"]
 
 log = logging.getLogger(__name__)
 
-SIM_DEVICE = "sim"
 WATCHDOG_MS = 250
 UWB_RATE_MAX_HZ = 10.0
 WHEEL_LIMIT_FRACTION = 0.9  # of the board's speed limit, which NACKs anything above
@@ -113,7 +112,6 @@ class AgentStats:
     stopped: bool = True  # the wheels are held at zero right now
     stop_reason: str = "starting"
     published: int = 0
-    neighbour_states: int = 0  # States from in-neighbours that passed the seq filter
     uwb_fixes: int = 0  # fixes fused into the estimator
     uwb_rejected: int = 0
     encoder_reports: int = 0
@@ -243,7 +241,6 @@ class Agent:
             self._seen[state.id] = _Seen(state, rx_mono)
             nb = self._nb.get(state.id)
             if nb is not None:
-                self.stats.neighbour_states += 1
                 nb.states += 1
                 if offset is not None:
                     nb.latency.add((rx_wall - (state.t_ns - offset)) / 1e9)
@@ -268,6 +265,11 @@ class Agent:
             t_ns = s.t_ns - offset - self._wall_minus_mono_ns
             out[j] = TimedState(t_ns / 1e9, np.array(s.pos), np.array(s.vel))
         return out, ""
+
+    def neighbour_states(self) -> int:
+        """States from in-neighbours that passed the seq filter, in all."""
+        with self._lock:
+            return sum(nb.states for nb in self._nb.values())
 
     def reset_timing(self) -> None:
         """Start the diag's timing windows afresh (loop periods, neighbour latencies and

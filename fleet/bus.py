@@ -66,6 +66,7 @@ __all__ = [
     "KEY_MISMATCH",
     "NOT_A_STATE_KEY",
     "Bus",
+    "isolated_config",
     "zenoh_config",
 ]
 
@@ -127,6 +128,19 @@ def zenoh_config(
     if gossip_scouting is not None:
         conf.insert_json5("scouting/gossip/enabled", json.dumps(gossip_scouting))
     return conf
+
+
+def isolated_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
+    """A peer session reached on ``listen`` that talks to ``connect`` only: no multicast
+    or gossip scouting, so it learns no other endpoint (DESIGN.md pitfalls; how the demo,
+    the tests and the benchmarks keep each link on its netem proxy)."""
+    return zenoh_config(
+        ZenohSection(),
+        listen=tuple(listen),
+        connect=tuple(connect),
+        multicast_scouting=False,
+        gossip_scouting=False,
+    )
 
 
 class Bus:

@@ -11,7 +11,6 @@ anything else, with a one-line reason on stderr, never a bare traceback
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
@@ -25,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 from rich.console import Console
 
 from fleet import __version__
-from fleet.config import FleetConfig, Robot, load_config
+from fleet.config import SIM_DEVICE, FleetConfig, Robot, load_config
 from fleet.errors import ConfigError, FleetError
 
 if TYPE_CHECKING:
@@ -457,9 +456,6 @@ def _sim_title(args: argparse.Namespace) -> str:
     return ", ".join(bits)
 
 
-SIM_DEVICE = "sim"
-
-
 class _StopSignal(BaseException):
     """SIGINT or SIGTERM asked a long-running command to stop (its normal end).
 
@@ -718,15 +714,11 @@ def _render_devices(emu: FleetEmulator, robots: Sequence[Robot], out: Console) -
 
 
 def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:
-    """Write ``obj`` so readers see either no file or all of it (temp file, then rename)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    from fleet.launch import write_json_atomic
+
     try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(json.dumps(obj, indent=2) + "\n")
-        os.replace(tmp, path)
+        write_json_atomic(path, obj)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
         raise FleetError(f"--devices-json {path}: cannot write: {exc.strerror or exc}") from None
 
 

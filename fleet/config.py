@@ -56,6 +56,7 @@ from pydantic_core import PydanticCustomError
 from fleet.errors import ConfigError
 
 __all__ = [
+    "SIM_DEVICE",
     "Anchor",
     "DirectedLink",
     "FleetConfig",
@@ -72,6 +73,7 @@ __all__ = [
     "to_toml",
 ]
 
+SIM_DEVICE = "sim"  # a robot's motor or uwb device that the emulator provides
 _ID_RE = re.compile(r"[a-z0-9_-]{1,32}")
 _CHUNK_RE = re.compile(r"[A-Za-z0-9_-]+")
 _ENDPOINT_RE = re.compile(r"[a-z][a-z0-9-]*/.+")
@@ -212,8 +214,8 @@ class Robot(BaseModel):
     offset: Vec2 = (0.0, 0.0)
     start: Vec2 = (0.0, 0.0)
     start_vel: Vec2 = (0.0, 0.0)
-    motor: str = "sim"
-    uwb: str = "sim"
+    motor: str = SIM_DEVICE
+    uwb: str = SIM_DEVICE
 
     @field_validator("id")
     @classmethod

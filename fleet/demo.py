@@ -34,8 +34,8 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from fleet.bus import Bus, zenoh_config
-from fleet.config import FleetConfig, ZenohSection
+from fleet.bus import Bus, isolated_config
+from fleet.config import FleetConfig
 from fleet.errors import FleetError
 from fleet.formation import (
     FORMATION_TOL_M,
@@ -233,13 +233,7 @@ def run_demo(
     ran_s = 0.0
     try:
         fleet.start()
-        zconf = zenoh_config(
-            ZenohSection(),
-            connect=[fleet.endpoint(r) for r in cfg.robot_ids],
-            listen=("tcp/127.0.0.1:0",),
-            multicast_scouting=False,
-            gossip_scouting=False,
-        )
+        zconf = isolated_config(["tcp/127.0.0.1:0"], [fleet.endpoint(r) for r in cfg.robot_ids])
         bus = Bus(cfg.key_prefix, None, zconf).open()
         # the 10 Hz poses: enough for a view, and no load on the agents' full-rate States
         bus.subscribe_states(obs.on_state, frozenset(cfg.robot_ids), kind="pose")

@@ -49,7 +49,7 @@ from typing import IO, Any, Self
 from fleet.config import FleetConfig, to_toml
 from fleet.errors import FleetError
 
-__all__ = ["LOCALHOST", "LocalFleet", "PairLink", "free_port", "plan_links"]
+__all__ = ["LOCALHOST", "LocalFleet", "PairLink", "free_port", "plan_links", "write_json_atomic"]
 
 log = logging.getLogger(__name__)
 
@@ -270,7 +270,8 @@ class LocalFleet:
 
     def write_endpoints(self) -> Path:
         """Write ``endpoints.json`` (DESIGN.md: a run's files) and return its path."""
-        _write_json(self.endpoints_path, {"robots": {r: self.endpoint(r) for r in self.ports}})
+        robots = {r: self.endpoint(r) for r in self.ports}
+        write_json_atomic(self.endpoints_path, {"robots": robots})
         return self.endpoints_path
 
     def dead(self) -> list[str]:
@@ -362,7 +363,12 @@ class LocalFleet:
         )
 
 
-def _write_json(path: Path, obj: Mapping[str, Any]) -> None:
+def write_json_atomic(path: Path, obj: Mapping[str, Any]) -> None:
+    """Write ``obj`` as JSON so that readers see no file or all of it (temp file, rename)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

@@ -578,10 +578,10 @@ def _format_address(address: tuple[str, int]) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
-def write_control_file(path: str | os.PathLike[str], address: tuple[str, int]) -> None:
-    """Write ``{"netem_control": "HOST:PORT"}`` to ``path`` (atomically, via rename)."""
+def write_json_atomic(path: str | os.PathLike[str], obj: Mapping[str, Any]) -> None:
+    """Write ``obj`` as JSON so that readers see no file or all of it (temp file, rename)."""
     target = Path(path)
-    text = json.dumps({CONTROL_FILE_KEY: _format_address(address)}) + "\n"
+    text = json.dumps(obj, indent=2) + "\n"
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent or Path("."))
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
@@ -591,6 +591,11 @@ def write_control_file(path: str | os.PathLike[str], address: tuple[str, int]) -
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def write_control_file(path: str | os.PathLike[str], address: tuple[str, int]) -> None:
+    """Write ``{"netem_control": "HOST:PORT"}`` to ``path`` (atomically, via rename)."""
+    write_json_atomic(path, {CONTROL_FILE_KEY: _format_address(address)})
 
 
 def read_control_file(path: str | os.PathLike[str]) -> tuple[str, int]:

@@ -27,14 +27,12 @@ import json
 import os
 import signal
 import sys
-import tempfile
 import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
 
 from sim_hw.netem import Impairment, Proxy
-from sim_hw.netem_control import CONTROL_FILE_KEY, ControlServer
+from sim_hw.netem_control import CONTROL_FILE_KEY, ControlServer, write_json_atomic
 
 __all__ = ["load_spec", "main"]
 
@@ -88,17 +86,6 @@ def load_spec(path: str | os.PathLike[str]) -> tuple[dict[str, Proxy], int | Non
     return proxies, seed
 
 
-def _write_atomic(path: Path, obj: Mapping[str, Any]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(json.dumps(obj, indent=2) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m sim_hw.netem_serve",
@@ -123,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for proxy in proxies.values():
             proxy.start()
         server = ControlServer(proxies).start()
-        _write_atomic(
+        write_json_atomic(
             Path(args.ready),
             {
                 "links": {name: p.endpoint for name, p in proxies.items()},

@@ -9,7 +9,6 @@ time, so a faster world would make the encoder velocities wrong.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -22,28 +21,17 @@ import pytest
 import zenoh
 
 from fleet.agent import Agent
-from fleet.bus import zenoh_config
-from fleet.config import FleetConfig, ZenohSection, parse_config
+from fleet.bus import isolated_config
+from fleet.config import FleetConfig, parse_config
+from fleet.launch import free_port
 from fleet.messages import WireError, decode_state
 from sim_hw.emulator import EmulatedRobot, FleetEmulator
 
 LOCALHOST = "127.0.0.1"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind((LOCALHOST, 0))
-        return int(s.getsockname()[1])
-
-
 def _zconf(listen: str, connect: list[str]) -> zenoh.Config:
-    return zenoh_config(
-        ZenohSection(),
-        listen=(listen,),
-        connect=tuple(connect),
-        multicast_scouting=False,
-        gossip_scouting=False,
-    )
+    return isolated_config([listen], connect)
 
 
 def _config(robots: dict[str, tuple[tuple[float, float], tuple[float, float]]]) -> FleetConfig:
@@ -65,7 +53,7 @@ class _Fleet:
         self.cfg = cfg
         self.emu = emu
         devices = emu.devices()
-        ports = [f"tcp/{LOCALHOST}:{_free_port()}" for _ in cfg.robots]
+        ports = [f"tcp/{LOCALHOST}:{free_port()}" for _ in cfg.robots]
         self.ports = ports
         self.agents: dict[str, Agent] = {}
         self.stops: dict[str, threading.Event] = {}
@@ -254,7 +242,7 @@ def test_hostile_payloads_are_dropped_counted_and_do_not_move_the_robot() -> Non
         r1 = fleet.agents["r1"]
         assert _wait(lambda: not r1.stats.stopped, 15.0)
         prefix = fleet.cfg.key_prefix
-        conf = _zconf(f"tcp/{LOCALHOST}:{_free_port()}", fleet.ports)
+        conf = _zconf(f"tcp/{LOCALHOST}:{free_port()}", fleet.ports)
         session = zenoh.open(conf)
         try:
             before_drops = r1.drops()

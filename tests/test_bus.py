@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import statistics
 import threading
 import time
@@ -21,8 +20,9 @@ import msgpack
 import pytest
 import zenoh
 
-from fleet.bus import KEY_MISMATCH, Bus, zenoh_config
+from fleet.bus import KEY_MISMATCH, Bus, isolated_config, zenoh_config
 from fleet.config import ZenohSection
+from fleet.launch import free_port
 from fleet.messages import Reason, State, encode_state, state_key
 
 LOCALHOST = "127.0.0.1"
@@ -32,20 +32,8 @@ IDS = frozenset({"r1", "r2", "r3"})
 pytestmark = pytest.mark.timeout(10)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind((LOCALHOST, 0))
-        return int(s.getsockname()[1])
-
-
 def _config(*, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> zenoh.Config:
-    return zenoh_config(
-        ZenohSection(),
-        listen=listen,
-        connect=connect,
-        multicast_scouting=False,
-        gossip_scouting=False,
-    )
+    return isolated_config(listen, connect)
 
 
 def _wait(
@@ -67,7 +55,7 @@ def _state(rid: str, seq: int) -> State:
 
 @pytest.fixture
 def endpoint() -> str:
-    return f"tcp/{LOCALHOST}:{_free_port()}"
+    return f"tcp/{LOCALHOST}:{free_port()}"
 
 
 @pytest.fixture

@@ -8,7 +8,6 @@ compared with the configured one.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import random
 import socket
@@ -16,10 +15,12 @@ import statistics
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
+from tcp_servers import TcpServer, echo
 
+from fleet.launch import free_port
 from sim_hw.netem import Impairment, Proxy, _Schedule
 
 pytestmark = pytest.mark.timeout(30)
@@ -28,59 +29,9 @@ LOCALHOST = "127.0.0.1"
 MS = 1e3
 
 
-class _Server:
-    """A loopback TCP server running ``handler(conn)`` on a thread per connection."""
-
-    def __init__(self, handler: Callable[[socket.socket], None]) -> None:
-        self._handler = handler
-        self._sock = socket.create_server((LOCALHOST, 0))
-        self.port: int = self._sock.getsockname()[1]
-        self._conns: list[socket.socket] = []
-        self._threads: list[threading.Thread] = []
-        self._lock = threading.Lock()
-        self._acceptor = threading.Thread(target=self._accept, name="test-server", daemon=True)
-        self._acceptor.start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                conn, _ = self._sock.accept()
-            except OSError:
-                return
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            t = threading.Thread(target=self._serve, args=(conn,), daemon=True)
-            with self._lock:
-                self._conns.append(conn)
-                self._threads.append(t)
-            t.start()
-
-    def _serve(self, conn: socket.socket) -> None:
-        # The test closing the server resets connections still being served.
-        with contextlib.suppress(OSError):
-            self._handler(conn)
-
-    def close(self) -> None:
-        # shutdown() wakes accept()/recv() blocked on other threads; close() alone may not.
-        for sock in [self._sock, *self._conns]:
-            with contextlib.suppress(OSError):
-                sock.shutdown(socket.SHUT_RDWR)
-        self._acceptor.join(5)
-        with self._lock:
-            threads = list(self._threads)
-        for t in threads:
-            t.join(5)
-        for sock in [self._sock, *self._conns]:
-            sock.close()
-
-
-def _echo(conn: socket.socket) -> None:
-    while data := conn.recv(65536):
-        conn.sendall(data)
-
-
 @pytest.fixture
-def echo_server() -> Iterator[_Server]:
-    server = _Server(_echo)
+def echo_server() -> Iterator[TcpServer]:
+    server = TcpServer(echo)
     try:
         yield server
     finally:
@@ -178,7 +129,7 @@ def test_schedule_bandwidth_serialises_chunks() -> None:
 # ------------------------------------------------------------- raw TCP links
 
 
-def test_fixed_delay_within_1ms(echo_server: _Server) -> None:
+def test_fixed_delay_within_1ms(echo_server: TcpServer) -> None:
     proxy = Proxy(LOCALHOST, echo_server.port, forward=Impairment(delay_ms=20.0))
     with proxy, _connect(proxy.port) as proxied, _connect(echo_server.port) as direct:
         _added_delays_ms(proxied, direct, 3)  # warm-up: first-use costs
@@ -190,7 +141,7 @@ def test_fixed_delay_within_1ms(echo_server: _Server) -> None:
         assert stats.connections == stats.active == 1
 
 
-def test_backward_delay_adds_up(echo_server: _Server) -> None:
+def test_backward_delay_adds_up(echo_server: TcpServer) -> None:
     proxy = Proxy(
         LOCALHOST,
         echo_server.port,
@@ -206,7 +157,7 @@ def test_backward_delay_adds_up(echo_server: _Server) -> None:
         assert statistics.median(added) == pytest.approx(7.0, abs=1.0)
 
 
-def test_jitter_bounds_on_the_wire(echo_server: _Server) -> None:
+def test_jitter_bounds_on_the_wire(echo_server: TcpServer) -> None:
     proxy = Proxy(
         LOCALHOST, echo_server.port, forward=Impairment(delay_ms=5.0, jitter_ms=3.0), seed=7
     )
@@ -219,7 +170,7 @@ def test_jitter_bounds_on_the_wire(echo_server: _Server) -> None:
     assert statistics.pstdev(added) > 0.8
 
 
-def test_jitter_keeps_byte_order_and_completeness(echo_server: _Server) -> None:
+def test_jitter_keeps_byte_order_and_completeness(echo_server: TcpServer) -> None:
     proxy = Proxy(
         LOCALHOST,
         echo_server.port,
@@ -250,7 +201,7 @@ def test_jitter_keeps_byte_order_and_completeness(echo_server: _Server) -> None:
     assert bytes(received) == expected
 
 
-def test_loss_is_a_stall_not_a_gap(echo_server: _Server) -> None:
+def test_loss_is_a_stall_not_a_gap(echo_server: TcpServer) -> None:
     proxy = Proxy(
         LOCALHOST,
         echo_server.port,
@@ -276,7 +227,7 @@ def test_bandwidth_limit_is_honoured() -> None:
             total += len(data)
         done.set()
 
-    server = _Server(sink)
+    server = TcpServer(sink)
     size, rate = 100_000, 250_000.0
     try:
         with Proxy(LOCALHOST, server.port, forward=Impairment(bandwidth=rate)) as proxy:
@@ -293,7 +244,7 @@ def test_bandwidth_limit_is_honoured() -> None:
     assert elapsed == pytest.approx(size / rate, rel=0.15)
 
 
-def test_cut_holds_traffic_and_restore_resumes(echo_server: _Server) -> None:
+def test_cut_holds_traffic_and_restore_resumes(echo_server: TcpServer) -> None:
     with Proxy(LOCALHOST, echo_server.port) as proxy, _connect(proxy.port) as sock:
         _roundtrip(sock, b"hello")
         proxy.cut()
@@ -311,7 +262,7 @@ def test_cut_holds_traffic_and_restore_resumes(echo_server: _Server) -> None:
         assert _roundtrip(sock, b"again") < 1.0
 
 
-def test_cut_with_drop_resets_and_restore_accepts_again(echo_server: _Server) -> None:
+def test_cut_with_drop_resets_and_restore_accepts_again(echo_server: TcpServer) -> None:
     with Proxy(LOCALHOST, echo_server.port) as proxy:
         with _connect(proxy.port) as sock:
             _roundtrip(sock, b"hello")
@@ -327,7 +278,7 @@ def test_cut_with_drop_resets_and_restore_accepts_again(echo_server: _Server) ->
         assert proxy.stats().connections == 2
 
 
-def test_stop_leaves_no_thread_and_no_listener(echo_server: _Server) -> None:
+def test_stop_leaves_no_thread_and_no_listener(echo_server: TcpServer) -> None:
     proxy = Proxy(LOCALHOST, echo_server.port, forward=Impairment(delay_ms=2000.0)).start()
     port = proxy.port
     sock = _connect(port)
@@ -363,12 +314,6 @@ def test_unreachable_target_rejects_the_client() -> None:
 # ------------------------------------------------------------------- Zenoh
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind((LOCALHOST, 0))
-        return int(s.getsockname()[1])
-
-
 def _zenoh_config(listen: list[str], connect: list[str]) -> object:
     import zenoh
 
@@ -386,7 +331,7 @@ def _zenoh_config(listen: list[str], connect: list[str]) -> object:
 def test_zenoh_pubsub_through_proxy_gets_the_configured_delay() -> None:
     zenoh = pytest.importorskip("zenoh")
     delay = 30.0
-    port_a = _free_port()
+    port_a = free_port()
     sessions: list[object] = []
     slow = Proxy(
         LOCALHOST,

@@ -21,7 +21,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from tcp_servers import TcpServer
+from tcp_servers import echo as tcp_echo
 
+from fleet.launch import free_port
 from sim_hw.netem import Impairment, Proxy
 from sim_hw.netem_control import (
     MAX_CLIENTS,
@@ -37,53 +40,9 @@ from sim_hw.netem_control import (
 LOCALHOST = "127.0.0.1"
 
 
-class _EchoServer:
-    """A loopback TCP echo server, a thread per connection."""
-
-    def __init__(self) -> None:
-        self._sock = socket.create_server((LOCALHOST, 0))
-        self.port: int = self._sock.getsockname()[1]
-        self._conns: list[socket.socket] = []
-        self._threads: list[threading.Thread] = []
-        self._lock = threading.Lock()
-        self._acceptor = threading.Thread(target=self._accept, name="test-echo", daemon=True)
-        self._acceptor.start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                conn, _ = self._sock.accept()
-            except OSError:
-                return
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            t = threading.Thread(target=self._echo, args=(conn,), daemon=True)
-            with self._lock:
-                self._conns.append(conn)
-                self._threads.append(t)
-            t.start()
-
-    @staticmethod
-    def _echo(conn: socket.socket) -> None:
-        with contextlib.suppress(OSError):
-            while data := conn.recv(65536):
-                conn.sendall(data)
-
-    def close(self) -> None:
-        for sock in [self._sock, *self._conns]:
-            with contextlib.suppress(OSError):
-                sock.shutdown(socket.SHUT_RDWR)
-        self._acceptor.join(5)
-        with self._lock:
-            threads = list(self._threads)
-        for t in threads:
-            t.join(5)
-        for sock in [self._sock, *self._conns]:
-            sock.close()
-
-
 @dataclass
 class _Fleet:
-    echo: _EchoServer
+    echo: TcpServer
     proxies: dict[str, Proxy]
     server: ControlServer
 
@@ -95,7 +54,7 @@ class _Fleet:
 @pytest.fixture
 def fleet() -> Iterator[_Fleet]:
     """Two proxied links to one echo server, behind a started control server."""
-    echo = _EchoServer()
+    echo = TcpServer(tcp_echo)
     proxies: dict[str, Proxy] = {}
     server: ControlServer | None = None
     try:
@@ -126,12 +85,6 @@ def _roundtrip_ms(sock: socket.socket, payload: bytes) -> float:
         assert chunk, "connection closed during a round trip"
         got += len(chunk)
     return (time.perf_counter() - t0) * 1e3
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind((LOCALHOST, 0))
-        return int(s.getsockname()[1])
 
 
 class _LineClient:
@@ -474,7 +427,7 @@ def test_cli_exit_codes(fleet: _Fleet, tmp_path: Path) -> None:
         assert "Traceback" not in result.stderr
         assert result.stderr.strip(), args
 
-    dead = f"{LOCALHOST}:{_free_port()}"
+    dead = f"{LOCALHOST}:{free_port()}"
     server_errors = [
         ("--address", dead, "list"),  # unreachable
         ("--address", address, "cut", "r9-r9"),  # unknown link

@@ -39,7 +39,6 @@ from typing import Any
 import zenoh
 
 from fleet.agent import Agent
-from fleet.bus import zenoh_config
 from fleet.config import load_config
 
 RAW_PREFIX = "agentbench/raw"
@@ -102,15 +101,9 @@ class RawPair:
 
 
 def _zconf(listen: str, connect: list[str]) -> zenoh.Config:
-    from fleet.config import ZenohSection
+    from fleet.bus import isolated_config
 
-    return zenoh_config(
-        ZenohSection(),
-        listen=(listen,),
-        connect=tuple(connect),
-        multicast_scouting=False,
-        gossip_scouting=False,
-    )
+    return isolated_config([listen], connect)
 
 
 def _reset_agent(agent: Agent) -> None:
@@ -185,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         "loops": st.loops,
         "overruns": st.overruns,
         "published": st.published,
-        "neighbour_states": st.neighbour_states,
+        "neighbour_states": agent.neighbour_states(),
         "safety_stops": st.safety_stops,
         "error": error,
     }

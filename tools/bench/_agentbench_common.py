@@ -15,7 +15,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -27,6 +26,8 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+
+from fleet.launch import free_port as free_port  # re-exported for the benchmarks
 
 LOCALHOST = "127.0.0.1"
 HERE = Path(__file__).resolve().parent
@@ -40,14 +41,34 @@ def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind((LOCALHOST, 0))
-        return int(s.getsockname()[1])
-
-
 def endpoint(port: int) -> str:
     return f"tcp/{LOCALHOST}:{port}"
+
+
+AGENT_WORKER = HERE / "_agentbench_agent.py"
+
+
+def agent_argv(
+    cfg_path: Path, robot_id: str, devices: dict[str, dict[str, str]], port: int, lifetime_s: float
+) -> list[str]:
+    """The command line of one agent worker listening on ``port``; ``lifetime_s`` is its
+    ``--duration``, a safety net against orphans."""
+    return [
+        sys.executable,
+        str(AGENT_WORKER),
+        "--config",
+        str(cfg_path),
+        "--robot",
+        robot_id,
+        "--motor",
+        devices[robot_id]["motor"],
+        "--uwb",
+        devices[robot_id]["uwb"],
+        "--listen",
+        endpoint(port),
+        "--duration",
+        f"{lifetime_s:g}",
+    ]
 
 
 def listening_ports() -> set[int]:
@@ -321,55 +342,18 @@ def cpu_between(a: CpuMark, b: CpuMark) -> dict[str, Any]:
 
 
 class DiagObserver:
-    """A Zenoh session on its own port connected to every agent, keeping each robot's
-    latest diag (and every diag, for per-second series).
-
-    It would be ``Bus.subscribe_diag``, but ``fleet.diag.decode_diag`` used to pass
-    ``max_buffer_size`` to ``msgpack.unpackb``, which msgpack 1.x does not take, so every
-    diag was dropped as ``bad_diag`` there. This decodes with ``decode_diag`` and falls
-    back to a plain ``msgpack.unpackb`` (``fallback_decodes`` counts the times).
-    """
+    """A tool session (``fleet.bus.Bus`` without a robot id) on its own port, connected
+    to every agent, keeping each robot's latest diag (and every diag, for series)."""
 
     def __init__(self, prefix: str, connect: Sequence[str]) -> None:
-        import zenoh
+        from fleet.bus import Bus, isolated_config
 
-        from fleet.bus import zenoh_config
-        from fleet.config import ZenohSection
-
-        conf = zenoh_config(
-            ZenohSection(),
-            listen=(endpoint(free_port()),),
-            connect=tuple(connect),
-            multicast_scouting=False,
-            gossip_scouting=False,
-        )
         self._lock = threading.Lock()
         self.latest: dict[str, dict[str, Any]] = {}
         self.history: dict[str, list[dict[str, Any]]] = {}
-        self.fallback_decodes = 0
         self.prefix = prefix
-        self.session = zenoh.open(conf)
-        self.sub = self.session.declare_subscriber(f"{prefix}/*/diag", self._on_sample)
-
-    def _on_sample(self, sample: Any) -> None:
-        import msgpack
-
-        from fleet.diag import decode_diag
-
-        payload = sample.payload.to_bytes()
-        try:
-            diag = decode_diag(payload)
-        except ValueError:
-            try:
-                obj = msgpack.unpackb(payload, raw=False)
-            except Exception:
-                return
-            if not isinstance(obj, dict) or not isinstance(obj.get("id"), str):
-                return
-            diag = obj
-            self.fallback_decodes += 1
-        robot_id = str(sample.key_expr)[len(self.prefix) + 1 :].split("/", 1)[0]
-        self._on_diag(robot_id, diag)
+        self.bus = Bus(prefix, None, isolated_config([endpoint(free_port())], connect)).open()
+        self.bus.subscribe_diag(self._on_diag)
 
     def _on_diag(self, robot_id: str, diag: dict[str, Any]) -> None:
         with self._lock:
@@ -393,9 +377,7 @@ class DiagObserver:
         return bool(pred(self.snapshot()))
 
     def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self.sub.undeclare()  # type: ignore[no-untyped-call]
-        self.session.close()  # type: ignore[no-untyped-call]
+        self.bus.close()
 
 
 def sigterm_as_interrupt() -> None:

@@ -60,7 +60,6 @@ from typing import Any
 import _agentbench_common as c
 
 HERE = Path(__file__).resolve().parent
-AGENT_WORKER = HERE / "_agentbench_agent.py"
 BARE_WORKER = HERE / "_agentbench_bare.py"
 TARGET_AGENT_P99_MS = 1.0  # 16 agents at 100 Hz
 TARGET_BARE_P99_MS = 0.1  # 32 bare processes at 100 Hz
@@ -157,23 +156,7 @@ def run_agents(n: int, rate: float, duration_s: float, settle_s: float) -> dict[
         devices = c.start_emulator(group, cfg_path, lifetime + 60.0)
 
         def argv_for(i: int, port: int) -> list[str]:
-            rid = ids[i]
-            return [
-                sys.executable,
-                str(AGENT_WORKER),
-                "--config",
-                str(cfg_path),
-                "--robot",
-                rid,
-                "--motor",
-                devices[rid]["motor"],
-                "--uwb",
-                devices[rid]["uwb"],
-                "--listen",
-                c.endpoint(port),
-                "--duration",
-                f"{lifetime:g}",
-            ]
+            return c.agent_argv(cfg_path, ids[i], devices, port, lifetime)
 
         t0 = time.monotonic()
         procs, ports, restarts = _spawn_chain(group, n, argv_for, 60.0)

@@ -57,8 +57,6 @@ import _agentbench_common as c
 import numpy as np
 
 TARGET_RATIO = 1.5
-HERE = Path(__file__).resolve().parent
-WORKER = HERE / "_agentbench_agent.py"
 
 
 def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
@@ -78,24 +76,13 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
         workers = []
         for i, rid in enumerate(ids):
             argv = [
-                sys.executable,
-                str(WORKER),
-                "--config",
-                str(cfg_path),
-                "--robot",
-                rid,
-                "--motor",
-                devices[rid]["motor"],
-                "--uwb",
-                devices[rid]["uwb"],
-                "--listen",
-                c.endpoint(agent_ports[i]),
+                *c.agent_argv(
+                    cfg_path, rid, devices, agent_ports[i], duration_s + warmup_s + 120
+                ),
                 "--raw-listen",
                 c.endpoint(raw_ports[i]),
                 "--raw-rate",
                 f"{rate_hz:g}",
-                "--duration",
-                f"{duration_s + warmup_s + 120:g}",  # a safety net against orphans
             ]
             for q in agent_ports[:i]:
                 argv += ["--connect", c.endpoint(q)]
