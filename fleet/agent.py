@@ -63,6 +63,7 @@ from firmware_iface.errors import DeviceError, FirmwareError
 from firmware_iface.motor import MotorBoard, Received
 from firmware_iface.motor_messages import EncoderReport
 from firmware_iface.uwb import Reading, UwbPoller, UwbTag
+from fleet.arming import MarginWatch
 from fleet.bus import Bus
 from fleet.clock_sync import ClockSync, wall_minus_monotonic_ns
 from fleet.config import SIM_DEVICE, FleetConfig
@@ -73,6 +74,7 @@ from fleet.estimator import PlanarEstimator
 from fleet.kinematics import OmniGeometry, limit_wheel_speeds, wheels_to_world, world_to_wheels
 from fleet.messages import SeqFilter, State
 from fleet.safety import Fence, guard_velocity
+from fleet.survey import SurveyResponder
 
 __all__ = ["WATCHDOG_MS", "Agent", "AgentStats"]
 
@@ -89,6 +91,7 @@ GUARD_LOG_S = 5.0
 SLIDE = 1.0  # fleet.safety's keep-right rule, so that robots in each other's way pass
 POSE_RATE_HZ = 10.0  # <prefix>/<id>/pose: every robot's position for everyone
 TIMING_WINDOW_S = 60.0
+PROCESSING_WINDOW_S = 10.0
 
 # Hold reasons (the part before ":" in AgentStats.stop_reason; counted in reasons).
 ESTOP = "estop"
@@ -207,6 +210,13 @@ class Agent:
         window = max(1, round(TIMING_WINDOW_S * cfg.fleet.rate_hz))
         self._periods = RingStats(window)
         self._nb = {j: _Neighbour(RingStats(window)) for j in self.links}
+        # step time, sensing to wheel command (s), over a shorter window than the periods:
+        # the survey's and the margin's processing term should not keep start-up's slow
+        # steps (imports, first connections) for a minute
+        self._processing = RingStats(max(1, round(PROCESSING_WINDOW_S * cfg.fleet.rate_hz)))
+        self._last_ages: dict[str, tuple[float | None, float | None]] = {}  # ms, last diag
+        self.margin = MarginWatch(cfg, cfg.safety.arming)
+        self._survey: SurveyResponder | None = None
         self._clock_sync: ClockSync | None = None
         self._bus: Bus | None = None
         self._wall_minus_mono_ns = wall_minus_monotonic_ns(self.clock_ns)
@@ -279,8 +289,22 @@ class Agent:
             for nb in self._nb.values():
                 nb.latency.clear()
                 nb.ages.clear()
+            self._processing.clear()
             self.stats.loops = 0
             self.stats.overruns = 0
+
+    def processing_ms(self) -> dict[str, Any]:
+        """The step time (sensing to wheel command) over the timing window: ``p50``,
+        ``p99``, ``max`` (ms, ``None`` before the first step) and ``n``."""
+        with self._lock:
+            values = self._processing.values()
+        stats = percentiles_ms(values)
+        return {**stats, "n": int(values.size)}
+
+    def last_ages(self) -> dict[str, tuple[float | None, float | None]]:
+        """Each in-neighbour's (mean, max) age at use over the last diag's second (ms)."""
+        with self._lock:
+            return dict(self._last_ages)
 
     def drops(self) -> dict[str, int]:
         """Every bad or unusable State dropped so far: the bus's decode drops (malformed,
@@ -317,11 +341,24 @@ class Agent:
             bus.subscribe_states(self._on_state, ids, senders=self.links)
             bus.subscribe_states(self._on_pose, ids, kind="pose")
             self._clock_sync = ClockSync(bus.ping, self.links).start()
+            self._survey = SurveyResponder(
+                bus,
+                tuple(self.links),
+                control_rate_hz=self.cfg.fleet.rate_hz,
+                processing=self.processing_ms,
+                ages=self.last_ages,
+            ).start()
+            if self.margin.mode != "off":
+                bus.subscribe_diag(self.margin.on_diag)
+                self.margin.start()
             finished = _Loop(self, motor, poller, bus, info).run(stop, duration_s)
             estop = not finished
         finally:
             if self._clock_sync is not None:
                 self._clock_sync.stop()
+            if self._survey is not None:
+                self._survey.stop()
+            self.margin.stop()
             if motor is not None:
                 self._stop_motor(motor, estop)
             self.stats.stopped = True
@@ -363,6 +400,25 @@ class Agent:
 
     # -- diagnostics -----------------------------------------------------------------------
 
+    def _margin_diag(self) -> dict[str, Any]:
+        v = self.margin.verdict()
+        return {
+            "arming": self.margin.mode,
+            "stable": None if v is None else v.stable,
+            "delay_scale_margin": None if v is None else v.delay_scale_margin,
+            "reason": "" if v is None else v.explain(self.robot_id),
+            "verdicts": self.margin.computed,
+        }
+
+    def margin_reason(self) -> str:
+        """``[safety] arming = "strict"``: why the delay margin holds the robot, or ``""``."""
+        if self.margin.mode != "strict":
+            return ""
+        v = self.margin.verdict()
+        if v is None:
+            return "margin:no verdict yet"
+        return v.explain(self.robot_id)
+
     def diag(self, now: float, seq: int, extra: dict[str, Any]) -> dict[str, Any]:
         """The diag map of DESIGN.md / :mod:`fleet.diag` (called by the loop)."""
         with self._lock:
@@ -371,14 +427,23 @@ class Agent:
         st = self.stats
         sync = self._clock_sync
         neighbours: dict[str, Any] = {}
+        processing = self.processing_ms()
+        proc_p99 = processing["p99"]
         with self._lock:
             for j, nb in self._nb.items():
                 ages = np.array(nb.ages)
                 nb.ages.clear()
                 est = None if sync is None else sync.estimate(j)
+                age = None if ages.size == 0 else round(float(ages.mean()) * 1e3, 3)
+                age_max = None if ages.size == 0 else round(float(ages.max()) * 1e3, 3)
+                self._last_ages[j] = (age, age_max)
                 neighbours[j] = {
-                    "age_ms": None if ages.size == 0 else round(float(ages.mean()) * 1e3, 3),
-                    "age_max_ms": None if ages.size == 0 else round(float(ages.max()) * 1e3, 3),
+                    "age_ms": age,
+                    "age_max_ms": age_max,
+                    # the effective delay of the link for the stability verdict
+                    "tau_ms": None
+                    if age_max is None or proc_p99 is None
+                    else round(age_max + proc_p99, 3),
                     "latency_ms": percentiles_ms(nb.latency.values()),
                     "offset_ms": None if est is None else est.offset_ns / 1e6,
                     "rtt_ms": None if est is None else 2.0 * est.delay_ns / 1e6,
@@ -397,6 +462,8 @@ class Agent:
                 "jitter_ms": percentiles_ms(np.abs(periods - nominal)),
             },
             "neighbours": neighbours,
+            "processing_ms": processing,
+            "margin": self._margin_diag(),
             "drops": self.drops(),
             "safety": {
                 "driving": not st.stopped,
@@ -539,6 +606,12 @@ class _Loop:
         return ""
 
     def step(self) -> None:
+        started = time.monotonic()
+        self._step()
+        with self.a._lock:
+            self.a._processing.add(time.monotonic() - started)
+
+    def _step(self) -> None:
         a, sf = self.a, self.a.safety
         self.sense()
         # The estimate, the State's stamp and the control step share one instant, taken
@@ -566,6 +639,11 @@ class _Loop:
         reason = self.motor_reason(now)
         seen = a._snapshot()
         neighbours, nb_reason = a._neighbours(seen)
+        # Ages are the links' effective delays whether or not the robot moves: strict
+        # arming judges them before the start.
+        with a._lock:
+            for j, got in neighbours.items():
+                a._nb[j].ages.append(now - got.t)
         if not reason:
             if est is None:
                 reason = NO_POSITION
@@ -579,15 +657,14 @@ class _Loop:
                     if s is None or now - s.t > sf.neighbour_stale_s:
                         reason = f"{NEIGHBOUR_STALE}:{j}"
                         break
+                else:
+                    reason = a.margin_reason()
         self.ready = not reason
         if not reason and not self.armed:
             reason = self.fleet_reason(now, seen)
         if reason or est is None:
             self.hold(reason or NO_POSITION)
             return
-        with a._lock:
-            for j, s in neighbours.items():
-                a._nb[j].ages.append(now - s.t)
         if a.stats.stopped:
             log.info("%s: driving", a.robot_id)
         a.stats.stopped = False

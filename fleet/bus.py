@@ -10,6 +10,7 @@ the layout; this module only wires it to Zenoh::
     <prefix>/<id>/diag      diagnostics once a second (fleet.diag)
     <prefix>/<id>/ping      a queryable answering PingQuery with PingReply
                             (t2 on receipt, t3 just before replying; Bus.ping asks)
+    <prefix>/<id>/survey    the agent's link survey (fleet.survey declares it)
     <prefix>/<id>/alive     a liveliness token, held while the Bus is open
                             (Bus.alive_peers asks, Bus.subscribe_alive watches)
 
@@ -34,7 +35,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence, Set
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal, Self
+from typing import Any, Literal, NamedTuple, Self
 
 import zenoh
 
@@ -66,6 +67,7 @@ __all__ = [
     "KEY_MISMATCH",
     "NOT_A_STATE_KEY",
     "Bus",
+    "PingTimes",
     "isolated_config",
     "zenoh_config",
 ]
@@ -80,6 +82,16 @@ BAD_DIAG = "bad_diag"
 """Drop counter: a diag sample that is not a msgpack map with an ``id``."""
 CALLBACK_ERROR = "callback_error"
 """Drop counter: the user's callback raised (logged, not propagated to Zenoh)."""
+
+class PingTimes(NamedTuple):
+    """The four timestamps of one PING exchange (ns): t1, t4 on the asker's clock, t2,
+    t3 on the replier's."""
+
+    t1: int
+    t2: int
+    t3: int
+    t4: int
+
 
 StateCallback = Callable[[State], object]
 DiagCallback = Callable[[str, dict[str, Any]], object]
@@ -379,44 +391,99 @@ class Bus:
             self._count(self._ping_drops, str(err.reason))
             query.reply_err(str(err))
             return
-        reply = encode_ping_reply(PingReply(asked.t1_ns, t2, self.clock()))
+        reply = encode_ping_reply(PingReply(asked.t1_ns, t2, self.clock(), asked.pad))
         query.reply(query.key_expr, reply)
 
     def ping(self, peer_id: str, timeout_s: float = 1.0) -> tuple[float, float] | None:
         """One PING exchange with ``peer_id``: ``(delay_ns, offset_ns)`` as
         :func:`~fleet.messages.ping_delay_offset_ns` computes them (offset = peer's
-        clock minus ours), or ``None`` without a valid reply within ``timeout_s``.
+        clock minus ours), or ``None`` without a valid reply within ``timeout_s``."""
+        times = self.ping_times(peer_id, timeout_s)
+        if times is None:
+            return None
+        t1, t2, t3, t4 = times
+        return ping_delay_offset_ns(PingReply(t1, t2, t3), t4)
 
-        Blocks the caller; t4 is taken on the Zenoh thread that delivers the reply.
-        """
-        session = self._open_session()
+    def ping_times(
+        self, peer_id: str, timeout_s: float = 1.0, pad: bytes = b""
+    ) -> PingTimes | None:
+        """One PING exchange with ``peer_id``, carrying ``pad`` both ways: the four
+        timestamps ``(t1, t2, t3, t4)`` (t1, t4 on our clock, t2, t3 on the peer's),
+        or ``None`` without a valid reply within ``timeout_s``. Blocks the caller."""
         done = threading.Event()
-        result: list[tuple[float, float]] = []
+        result: list[PingTimes | None] = []
+
+        def finish(times: PingTimes | None) -> None:
+            result.append(times)
+            done.set()
+
+        self.ping_start(peer_id, timeout_s, pad, finish)
+        done.wait(timeout_s + 1.0)
+        return result[0] if result else None
+
+    def ping_start(
+        self,
+        peer_id: str,
+        timeout_s: float,
+        pad: bytes,
+        on_done: Callable[[PingTimes | None], object],
+    ) -> None:
+        """Send one PING to ``peer_id`` and return at once; ``on_done`` is called once,
+        on a Zenoh thread: with the timestamps of the first valid reply, or with ``None``
+        when the query ends without one (timeout, no such peer). t4 is taken as the
+        reply is delivered, so pings can be pipelined on a slow link."""
+        session = self._open_session()
+        lock = threading.Lock()
+        called = [False]
         t1 = self.clock()
+
+        def finish(times: PingTimes | None) -> None:
+            with lock:
+                if called[0]:
+                    return
+                called[0] = True
+            on_done(times)
 
         def on_reply(reply: zenoh.Reply) -> None:
             t4 = self.clock()
             sample = reply.ok
-            if sample is None or done.is_set():
+            if sample is None:
                 return
             try:
                 answer = decode_ping_reply(sample.payload.to_bytes())
             except WireError as err:
                 log.debug("bad ping reply from %s: %s", peer_id, err)
                 return
-            if answer.t1_ns != t1:
-                return
-            result.append(ping_delay_offset_ns(answer, t4))
-            done.set()
+            if answer.t1_ns == t1:
+                finish(PingTimes(t1, answer.t2_ns, answer.t3_ns, t4))
 
         session.get(
             ping_key(self.prefix, peer_id),
-            on_reply,
-            payload=encode_ping_query(PingQuery(t1)),
+            zenoh.handlers.Callback(on_reply, lambda: finish(None)),
+            payload=encode_ping_query(PingQuery(t1, pad)),
             timeout=timeout_s,
         )
-        done.wait(timeout_s)
-        return result[0] if result else None
+
+    # -- other queryables ----------------------------------------------------------------
+
+    def declare_queryable(self, key: str, callback: Callable[[zenoh.Query], object]) -> None:
+        """Answer gets on ``key`` with ``callback`` (on a Zenoh thread), until :meth:`close`.
+        The callback owns the query: it may reply later, from another thread."""
+        self._declared.append(self._open_session().declare_queryable(key, callback))
+
+    def query(
+        self, key: str, payload: bytes, timeout_s: float
+    ) -> list[tuple[str, bytes | None, str | None]]:
+        """A get on ``key``, waiting at most ``timeout_s``: every reply as
+        ``(key, payload, None)`` or, for an error reply, ``(key, None, message)``."""
+        session = self._open_session()
+        out: list[tuple[str, bytes | None, str | None]] = []
+        for reply in session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes(), None))
+            elif reply.err is not None:
+                out.append(("", None, reply.err.payload.to_string()))
+        return out
 
     # -- liveliness ----------------------------------------------------------------------
 

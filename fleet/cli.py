@@ -80,6 +80,53 @@ def _add_config(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_zenoh_flags(p: argparse.ArgumentParser, *, tool: bool = False) -> None:
+    """Zenoh's own connection flags (as its tools spell them); ``tool``: also
+    ``--endpoints`` (a running fleet's endpoints.json)."""
+    p.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
+    p.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447",
+    )
+    p.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on (repeatable)",
+    )
+    p.add_argument(
+        "--no-multicast-scouting",
+        action="store_true",
+        help="disable Zenoh's multicast scouting (then only --connect/--listen are used)",
+    )
+    p.add_argument(
+        "--no-gossip-scouting",
+        action="store_true",
+        help="disable Zenoh's gossip scouting, so peers learn no endpoints from each other "
+        "(needed when links go through netem proxies)",
+    )
+    p.add_argument(
+        "-c",
+        "--zenoh-config",
+        metavar="FILE",
+        help="a Zenoh config file (json5), under the [zenoh] section and the flags above "
+        "(Zenoh's own tools call this -c/--config; --config here is the fleet.toml)",
+    )
+    if tool:
+        p.add_argument(
+            "--endpoints",
+            metavar="FILE",
+            help="connect to every agent listed in this endpoints.json (fleet demo --out "
+            "DIR writes DIR/endpoints.json), with scouting off",
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="fleet",
@@ -220,41 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     ag.add_argument("--robot", required=True, metavar="ID", help="this robot's id")
     ag.add_argument("--motor", metavar="DEV", help="motor board device or pyserial URL")
     ag.add_argument("--uwb", metavar="DEV", help="UWB tag device or pyserial URL")
-    ag.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
-    ag.add_argument(
-        "-e",
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447",
-    )
-    ag.add_argument(
-        "-l",
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to listen on (repeatable)",
-    )
-    ag.add_argument(
-        "--no-multicast-scouting",
-        action="store_true",
-        help="disable Zenoh's multicast scouting (then only --connect/--listen are used)",
-    )
-    ag.add_argument(
-        "--no-gossip-scouting",
-        action="store_true",
-        help="disable Zenoh's gossip scouting, so peers learn no endpoints from each other "
-        "(needed when links go through netem proxies)",
-    )
-    ag.add_argument(
-        "-c",
-        "--zenoh-config",
-        metavar="FILE",
-        help="a Zenoh config file (json5), under the [zenoh] section and the flags above "
-        "(Zenoh's own tools call this -c/--config; --config here is the fleet.toml)",
-    )
+    _add_zenoh_flags(ag)
     ag.add_argument(
         "--release-estop",
         action="store_true",
@@ -276,6 +289,52 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop after this many wall-clock seconds (default: run until Ctrl-C)",
     )
     ag.set_defaults(func=cmd_agent)
+
+    pg = sub.add_parser(
+        "ping",
+        help="survey every link's delay (the paper's PING procedure), then the verdict",
+        description="Ask every agent to ping the robots whose States it uses (-n samples "
+        "per link, paced at --rate), build each link's delay tau = one-way delay + the "
+        "sender's sampling period + the receiver's processing time, and judge them as "
+        "fleet analyze does: the paper's tau_max, the exact margin, the verdict for the "
+        "measured per-link delays and its delay_scale_margin (and suggested gains when "
+        "unsafe). Joins a running fleet with the [zenoh] section, the Zenoh flags, or "
+        "--endpoints. Exit 3 when the measured delays are not stable, 1 when an agent "
+        "does not answer (named).",
+    )
+    _add_config(pg)
+    pg.add_argument(
+        "-n", "--samples", type=_positive(int), metavar="N",
+        help="pings per link (default: [survey] samples, 20)",
+    )
+    pg.add_argument(
+        "-w", "--warmup", type=_non_negative, default=0.2, metavar="SECONDS",
+        help="pings before the measured ones, seconds (default 0.2)",
+    )
+    pg.add_argument(
+        "-s", "--size", type=_non_negative_int, default=0, metavar="BYTES",
+        help="ping payload size in bytes, both ways (default: a bare ping, ~40 bytes)",
+    )
+    pg.add_argument(
+        "--rate", type=_positive(float), metavar="HZ",
+        help="pings per second per link, at most 200 (default: [survey] rate_hz, 25)",
+    )
+    pg.add_argument(
+        "--delay-estimate", choices=["rtt", "half_rtt", "clock"],
+        help="the one-way delay tau is built on: the whole RTT (conservative), RTT/2 "
+        "(symmetric links), or t4-t3 (externally synchronised clocks); default: "
+        "[survey] delay_estimate, rtt",
+    )
+    pg.add_argument(
+        "--timeout", type=_positive(float), metavar="SECONDS",
+        help="give up on agents that have not answered by then (default: the survey's "
+        "own duration + 5 s)",
+    )
+    pg.add_argument(
+        "--no-suggest", action="store_true", help="do not search gains when unsafe"
+    )
+    _add_zenoh_flags(pg, tool=True)
+    pg.set_defaults(func=cmd_ping)
 
     dm = sub.add_parser(
         "demo",
@@ -362,6 +421,131 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         if suggestion is not None:
             render_suggestion(suggestion, out)
     return EXIT_OK if configured_delays_stable(report) else EXIT_UNSTABLE
+
+
+def _tool_zenoh(args: argparse.Namespace, cfg: FleetConfig) -> Any:
+    """The Zenoh config of a tool session (ping, monitor): ``--endpoints`` connects to
+    every agent listed, scouting off, as the demo's own observer does; otherwise the
+    [zenoh] section and Zenoh's flags."""
+    import zenoh
+
+    from fleet.bus import isolated_config, zenoh_config
+
+    try:
+        if getattr(args, "endpoints", None):
+            agents = _read_endpoints(args.endpoints)
+            return isolated_config(["tcp/127.0.0.1:0"], [*agents, *args.connect])
+        return zenoh_config(
+            cfg.zenoh,
+            mode=args.mode,
+            connect=args.connect,
+            listen=args.listen,
+            multicast_scouting=False if args.no_multicast_scouting else None,
+            gossip_scouting=False if args.no_gossip_scouting else None,
+            config_file=args.zenoh_config,
+        )
+    except zenoh.ZError as exc:
+        raise FleetError(f"bad Zenoh settings: {exc}") from None
+
+
+def _read_endpoints(path: str) -> list[str]:
+    try:
+        data = json.loads(Path(path).read_text())
+        robots = data["robots"]
+        if not isinstance(robots, dict) or not all(isinstance(v, str) for v in robots.values()):
+            raise TypeError
+    except FileNotFoundError:
+        raise FleetError(f"--endpoints {path}: no such file (fleet demo --out DIR writes "
+                         "DIR/endpoints.json once the agents are up)") from None
+    except (OSError, ValueError, KeyError, TypeError):
+        raise FleetError(f'--endpoints {path}: not an endpoints.json ({{"robots": {{"r1": '
+                         '"tcp/HOST:PORT", ...}}}})') from None
+    return list(robots.values())
+
+
+def cmd_ping(args: argparse.Namespace) -> int:
+    import threading
+    import time
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from fleet.bus import Bus
+    from fleet.ping_report import missing_links, ping_report
+    from fleet.render import render_ping
+    from fleet.survey import MAX_SIZE, SurveyRequest, request_surveys
+
+    cfg = _load(args)
+    if args.size > MAX_SIZE:
+        raise ConfigError("--size", "size", f"{args.size} bytes is over the limit of {MAX_SIZE}")
+    if args.rate is not None and args.rate > 200:
+        raise ConfigError("--rate", "rate", f"{args.rate:g} pings/s per link is over 200")
+    request = SurveyRequest(
+        samples=args.samples or cfg.survey.samples,
+        warmup_s=args.warmup,
+        size=args.size,
+        rate_hz=args.rate or cfg.survey.rate_hz,
+    )
+    mode = args.delay_estimate or cfg.survey.delay_estimate
+    timeout = args.timeout or request.duration_s() + 5.0
+    targets = list(dict.fromkeys(d.target for d in cfg.directed_links()))
+    if not targets:
+        raise ConfigError(str(args.config), "links", "no links: there is nothing to survey")
+    err = Console(stderr=True)
+    started = time.monotonic()
+    answered: list[str] = []
+    with Bus(cfg.key_prefix, None, _tool_zenoh(args, cfg)) as bus:
+        result: list[Any] = []
+        worker = threading.Thread(
+            target=lambda: result.append(
+                request_surveys(bus, targets, request, timeout, answered.append)
+            ),
+            daemon=True,
+        )
+        worker.start()
+        with Progress(
+            TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
+            console=err, transient=True, disable=args.json or not err.is_terminal,
+        ) as progress:
+            links = len(cfg.directed_links())
+            task = progress.add_task("", total=100)
+            while worker.is_alive():
+                frac = min(0.95, (time.monotonic() - started) / request.duration_s())
+                progress.update(
+                    task,
+                    completed=100 * max(frac, len(answered) / len(targets)),
+                    description=f"surveying {links} links: {len(answered)}/{len(targets)} "
+                    "robots answered",
+                )
+                worker.join(0.1)
+    answers, failures = result[0]
+    if failures:
+        why = [failures[r] for r in targets if r in failures]
+        raise FleetError("no survey from " + "; ".join(why))
+    lost = missing_links(cfg, answers)
+    if lost:
+        raise FleetError("links not measured: " + "; ".join(lost))
+    report = ping_report(cfg, answers, mode)
+    report["request"] = request.model_dump()
+    report["duration_s"] = round(time.monotonic() - started, 3)
+    suggestion = None
+    if report["stable"] is False and not args.no_suggest:
+        from fleet.gain_design import suggest_gains
+        from fleet.margin import with_delays
+
+        measured = {(r["from"], r["to"]): r["tau_s"] for r in report["links"]}
+        with err.status("searching gains", spinner="dots") if not args.json else nullcontext():
+            suggestion = suggest_gains(with_delays(cfg, measured), peak_speed=_peak_speed_sim)
+        report["suggested_gains"] = _suggestion_json(suggestion)
+    if args.json:
+        _emit_json(report)
+    else:
+        out = Console()
+        render_ping(report, out, source=str(args.config))
+        if suggestion is not None:
+            from fleet.render import render_suggestion
+
+            render_suggestion(suggestion, out)
+    return EXIT_OK if report["stable"] else EXIT_UNSTABLE
 
 
 def _peak_speed_sim(cfg: FleetConfig) -> float:

@@ -333,6 +333,10 @@ class SafetySection(BaseModel):
     ``start_together``: a robot first moves only once every robot of the fleet reports
     itself ready, so that no robot builds up a velocity the held ones do not balance
     (which would leave the whole formation drifting).
+    ``arming``: what an agent does with the stability verdict on the delays the fleet
+    measures while it runs (:mod:`fleet.arming`): ``"strict"`` does not start, and
+    holds, while the measured delays are outside the margin; ``"warn"`` only logs;
+    ``"off"`` computes nothing.
     """
 
     model_config = _MODEL_CONFIG
@@ -346,6 +350,7 @@ class SafetySection(BaseModel):
     fence_margin: NonNegative = 0.25
     room: tuple[Vec2, Vec2] | None = None
     start_together: Annotated[bool, Strict()] = True
+    arming: Literal["strict", "warn", "off"] = "warn"
 
     @field_validator("room")
     @classmethod
@@ -358,6 +363,22 @@ class SafetySection(BaseModel):
                     "with x_min < x_max and y_min < y_max"
                 )
         return value
+
+
+class SurveySection(BaseModel):
+    """``[survey]``: how ``fleet ping`` reads its measurements (:mod:`fleet.ping_report`).
+
+    ``delay_estimate``: the one-way delay a link's tau is built on: ``"rtt"`` the whole
+    round trip (conservative: covers any asymmetry; the paper's reading), ``"half_rtt"``
+    (right on symmetric links only), ``"clock"`` (t4 - t3: only for clocks synchronised
+    externally, by chrony or PTP, or one host).
+    """
+
+    model_config = _MODEL_CONFIG
+
+    delay_estimate: Literal["rtt", "half_rtt", "clock"] = "rtt"
+    samples: Annotated[int, Strict(), Field(ge=1, le=1000)] = 20
+    rate_hz: Annotated[Number, Field(gt=0, le=200)] = 25.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -388,6 +409,7 @@ class FleetConfig(BaseModel):
     uwb: UwbSection = Field(default_factory=UwbSection)
     zenoh: ZenohSection = Field(default_factory=ZenohSection)
     safety: SafetySection = Field(default_factory=SafetySection)
+    survey: SurveySection = Field(default_factory=SurveySection)
 
     @field_validator("robots")
     @classmethod
@@ -822,9 +844,18 @@ def to_toml(cfg: FleetConfig) -> str:
     lines += [
         f"{name} = {_toml_float(getattr(sf, name))}"
         for name in SafetySection.model_fields
-        if name not in ("room", "start_together")
+        if name not in ("room", "start_together", "arming")
     ]
     lines.append(f"start_together = {'true' if sf.start_together else 'false'}")
+    lines.append(f"arming = {_toml_str(sf.arming)}")
     if sf.room is not None:
         lines.append(f"room = [{_toml_floats(sf.room[0])}, {_toml_floats(sf.room[1])}]")
+    sv = cfg.survey
+    lines += [
+        "",
+        "[survey]",
+        f"delay_estimate = {_toml_str(sv.delay_estimate)}",
+        f"samples = {sv.samples}",
+        f"rate_hz = {_toml_float(sv.rate_hz)}",
+    ]
     return "\n".join(lines) + "\n"

@@ -414,26 +414,17 @@ def _verdict_for(
 ) -> dict[str, Any] | None:
     """``fleet analyze``'s ``delays`` verdict with each link's delay replaced by the age
     at use its receiver measured (links without a measurement keep their delay)."""
-    from fleet.analysis import analyze
-    from fleet.config import Link
+    from fleet.margin import VERDICT_KEYS, analyze_measured
 
     if not ages:
         return None
-    links = tuple(
-        Link.model_validate(
-            {"from": d.source, "to": d.target, "weight": d.weight,
-             "delay": ages.get((d.source, d.target), d.delay)}
-        )
-        for d in cfg.directed_links()
-    )
     try:
-        verdict = analyze(cfg.model_copy(update={"links": links})).get("delays")
+        verdict = analyze_measured(cfg, ages).get("delays")
     except FleetError:
         return None
     if not isinstance(verdict, dict):
         return None
-    keep = ("stable", "rightmost_real", "delay_scale_margin")
-    return {k: verdict.get(k) for k in keep}
+    return {k: verdict.get(k) for k in VERDICT_KEYS}
 
 
 def _round(value: float | None, digits: int = 4) -> float | None:

@@ -9,6 +9,9 @@ decodable by any stock msgpack library::
     PingReply   {"t1_ns": int, "t2_ns": int, "t3_ns": int}
                 t1 echoed; t2, t3 = the replier's receive and send times
 
+A ping may carry ``"pad": bytes`` (``fleet ping --size``: a payload as large as the
+fleet's real messages), which the reply echoes, so both directions carry it.
+
 Keys not listed are ignored on decoding, because DESIGN.md allows new keys to be
 added ("these never change meaning"); an old agent must keep reading a newer
 sender's States. There is no version field, since DESIGN.md defines none.
@@ -153,6 +156,7 @@ class PingQuery:
     """The payload of a get on ``<prefix>/<id>/ping``."""
 
     t1_ns: int  # asker's clock when sending
+    pad: bytes = b""  # padding to a payload size; echoed in the reply
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,6 +166,7 @@ class PingReply:
     t1_ns: int
     t2_ns: int
     t3_ns: int
+    pad: bytes = b""
 
 
 # -- encoding (hot path: no pydantic) ------------------------------------------------------
@@ -194,15 +199,19 @@ def encode_state(state: State) -> bytes:
 
 def encode_ping_query(query: PingQuery) -> bytes:
     """Pack a ping query."""
-    packed: bytes = msgpack.packb({"t1_ns": query.t1_ns})
+    body: dict[str, object] = {"t1_ns": query.t1_ns}
+    if query.pad:
+        body["pad"] = query.pad
+    packed: bytes = msgpack.packb(body)
     return packed
 
 
 def encode_ping_reply(reply: PingReply) -> bytes:
     """Pack a ping reply."""
-    packed: bytes = msgpack.packb(
-        {"t1_ns": reply.t1_ns, "t2_ns": reply.t2_ns, "t3_ns": reply.t3_ns}
-    )
+    body: dict[str, object] = {"t1_ns": reply.t1_ns, "t2_ns": reply.t2_ns, "t3_ns": reply.t3_ns}
+    if reply.pad:
+        body["pad"] = reply.pad
+    packed: bytes = msgpack.packb(body)
     return packed
 
 
@@ -232,6 +241,7 @@ class _StateWire(BaseModel):
 class _PingQueryWire(BaseModel):
     model_config = _WIRE_CONFIG
     t1_ns: _Count
+    pad: Annotated[bytes, Strict()] = b""
 
 
 class _PingReplyWire(BaseModel):
@@ -239,6 +249,7 @@ class _PingReplyWire(BaseModel):
     t1_ns: _Count
     t2_ns: _Count
     t3_ns: _Count
+    pad: Annotated[bytes, Strict()] = b""
 
 
 _REASONS: Final = {
@@ -305,7 +316,8 @@ def decode_state(data: bytes | bytearray | memoryview, known_ids: Set[str] | Non
 
 def decode_ping_query(data: bytes | bytearray | memoryview) -> PingQuery:
     """Check and unpack a ping query."""
-    return PingQuery(t1_ns=_decode(data, _PingQueryWire, "ping query").t1_ns)
+    m = _decode(data, _PingQueryWire, "ping query")
+    return PingQuery(t1_ns=m.t1_ns, pad=m.pad)
 
 
 def decode_ping_reply(data: bytes | bytearray | memoryview) -> PingReply:
@@ -314,7 +326,7 @@ def decode_ping_reply(data: bytes | bytearray | memoryview) -> PingReply:
     m = _decode(data, _PingReplyWire, "ping reply")
     if m.t3_ns < m.t2_ns:
         raise WireError("ping reply", Reason.INCONSISTENT, "t3_ns", "t3_ns < t2_ns")
-    return PingReply(t1_ns=m.t1_ns, t2_ns=m.t2_ns, t3_ns=m.t3_ns)
+    return PingReply(t1_ns=m.t1_ns, t2_ns=m.t2_ns, t3_ns=m.t3_ns, pad=m.pad)
 
 
 def ping_delay_offset_ns(reply: PingReply, t4_ns: int) -> tuple[float, float]:

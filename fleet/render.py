@@ -144,3 +144,72 @@ def render_sim(r: dict[str, Any], out: Console, source: str) -> None:
         out.print(f"{r['runs']} runs: {rs}")
     if r.get("plot"):
         out.print(f"plot: {r['plot']}")
+
+
+_ESTIMATE_NOTE = {
+    "rtt": "one-way delay taken as the whole RTT (conservative: covers any asymmetry)",
+    "half_rtt": "one-way delay taken as RTT/2 (right on symmetric links only; an "
+    "asymmetric link hides its asymmetry in the clock offset)",
+    "clock": "one-way delay t4 - t3 on the robots' own clocks (needs clocks synchronised "
+    "externally)",
+}
+
+
+def render_ping(r: dict[str, Any], out: Console, source: str) -> None:
+    """``fleet ping``: the per-link table, then the verdicts."""
+    req = r.get("request", {})
+    out.print(
+        f"[bold]{source}[/]: {len(r['links'])} links surveyed, {req.get('samples', '?')} "
+        f"pings each in {r.get('duration_s', 0):.2f} s; k1 = {r['gains']['k1']:g}, "
+        f"k2 = {r['gains']['k2']:g}"
+    )
+    t = Table()
+    for col in (
+        "link", "rtt min/med/p99/max ms", "one-way ms", "offset ms", "delay ms",
+        "+ sampling", "+ processing", "tau s", "paper tau s", "configured s",
+    ):
+        t.add_column(col, justify="right")
+    for row in r["links"]:
+        rtt, ow = row["rtt_ms"], row["one_way_ms"]
+        lost = f" ({row['lost']} lost)" if row["lost"] else ""
+        t.add_row(
+            f"{row['from']} -> {row['to']}{lost}",
+            f"{rtt['min']:.2f}/{rtt['median']:.2f}/{rtt['p99']:.2f}/{rtt['max']:.2f}",
+            f"{ow['median']:.2f}",
+            f"{row['offset_ms']:+.2f}",
+            f"{row['delay_ms']:.2f}",
+            f"{row['sampling_ms']:.1f}",
+            f"{row['processing_ms']:.2f}",
+            f"{row['tau_s']:.4f}",
+            f"{row['paper_tau_s']:.4f}",
+            _num(row["configured_delay_s"], ".4f"),
+        )
+    out.print(t)
+    mode = r["delay_estimate"]
+    out.print(f"delay estimate [bold]{mode}[/]: {_ESTIMATE_NOTE[mode]}")
+    out.print(
+        "tau = delay + the sender's sampling period + the receiver's step time (p99); the "
+        "paper's tau = max ping + processing"
+    )
+    for w in r.get("warnings", []):
+        out.print(f"[yellow]warning:[/] {w}")
+    paper = r["paper_tau_max"]
+    if paper is not None:
+        verdict = "safe" if r["paper_verdict"] else "unsafe"
+        out.print(
+            f"paper (Theorem 1/2 as printed): tau_max = {paper:.4f} s; its own reading of "
+            f"these measurements: {verdict}"
+        )
+    exact = _num(r["exact_tau_max"], ".4f", " s")
+    out.print(f"exact margin, every link with the same delay: {exact}")
+    margin = r["delay_scale_margin"]
+    if r["stable"]:
+        out.print(
+            f"[bold green]stable[/] with the measured delays: they may all grow x{margin:.2f} "
+            "before the fleet loses stability"
+        )
+    elif r["stable"] is False:
+        shrink = "" if not margin else f"; they must shrink to x{margin:.2f}"
+        out.print(f"[bold red]NOT stable[/] with the measured delays{shrink} (exit 3)")
+    else:
+        out.print(r.get("reason", "no verdict"))

@@ -1,0 +1,123 @@
+"""`fleet ping` and strict arming end to end, on `fleet demo`'s emulated fleet.
+
+Real processes (emulator, netem proxies, one `fleet agent` per robot), real Zenoh on
+loopback; `fleet ping` is run as a user runs it, with ``--endpoints`` into the running
+demo (the demo's ``on_ready`` hook starts it once every agent is up).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from io import StringIO
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from rich.console import Console
+
+from fleet.config import load_config, parse_config
+from fleet.demo import run_demo
+from fleet.formation import read_truth
+from fleet.launch import LocalFleet
+
+ROOT = Path(__file__).resolve().parent.parent
+PHYSICAL = ROOT / "fleet" / "examples" / "paper_physical.toml"
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_demo import _assert_cleaned_up, _ring4  # noqa: E402
+
+
+def _quiet() -> Console:
+    return Console(file=StringIO(), width=120)
+
+
+def _ping(fleet: LocalFleet, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "fleet.cli", "ping", "--config", str(fleet.config_path),
+         "--endpoints", str(fleet.endpoints_path), "--json", *args],
+        capture_output=True, text=True, timeout=60,
+    )
+
+
+@pytest.mark.timeout(150)
+def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
+    tmp_path: Path,
+) -> None:
+    """The paper's physical experiment (77, 63, 68, 82 ms) with ``arming = "strict"``.
+
+    In "clock" mode (one host: the clocks agree) each direction's delay comes back from
+    netem within a millisecond, and k1 = 1, k2 = 1.4 are judged safe. The default "rtt"
+    reading takes the whole round trip (~160 ms) as the one-way delay: with the sampling
+    period on top, that is over this fleet's exact margin, so the conservative reading
+    says unsafe (exit 3) - which is why the mode is a choice.
+    """
+    base = load_config(PHYSICAL)
+    cfg = base.model_copy(
+        update={"safety": base.safety.model_copy(update={"arming": "strict"})}
+    )
+    pings: dict[str, subprocess.CompletedProcess[str]] = {}
+
+    def on_ready(fleet: LocalFleet) -> None:
+        time.sleep(2.0)  # let the loops run, so that their step times are measured
+        pings["clock"] = _ping(fleet, "--delay-estimate", "clock")
+        pings["rtt"] = _ping(fleet, "--no-suggest")
+
+    summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=15.0, console=_quiet(),
+                       on_ready=on_ready)
+    clock = pings["clock"]
+    assert clock.returncode == 0, clock.stderr
+    report: dict[str, Any] = json.loads(clock.stdout)
+    assert report["delay_estimate"] == "clock"
+    assert report["stable"] is True and report["delay_scale_margin"] > 1.2
+    for key in ("paper_tau_max", "exact_tau_max", "delay_scale_margin", "links"):
+        assert key in report
+    assert len(report["links"]) == len(cfg.directed_links())
+    for row in report["links"]:
+        want_ms = row["configured_delay_s"] * 1e3
+        assert want_ms <= row["one_way_ms"]["median"] < want_ms + 1.0, row
+        assert row["processing_ms"] > 0.0  # the receiving agent's own step time
+        assert row["sampling_ms"] == 20.0
+        assert row["lost"] == 0
+        assert row["tau_s"] >= (want_ms + 20.0) / 1e3
+    rtt = pings["rtt"]
+    assert rtt.returncode == 3, rtt.stderr
+    assert json.loads(rtt.stdout)["stable"] is False
+    # strict arming waited for the verdict and then let the fleet form up
+    assert summary["converged"] is True, summary
+    for robot in summary["per_robot"].values():
+        assert robot["state"] == "driving"
+    _assert_cleaned_up(tmp_path / "run")
+
+
+@pytest.mark.timeout(150)
+def test_strict_arming_keeps_a_fleet_with_too_slow_links_still(tmp_path: Path) -> None:
+    """0.40 s on every link of a 4-ring, 1.56 x the exact margin: `fleet ping` says
+    unsafe (exit 3), and with ``arming = "strict"`` no robot moves; each one says which
+    link and by how much."""
+    cfg = parse_config(_ring4("strict", 0.40, 'arming = "strict"'), "ring4-strict")
+    pings: list[subprocess.CompletedProcess[str]] = []
+
+    def on_ready(fleet: LocalFleet) -> None:
+        pings.append(_ping(fleet, "--delay-estimate", "half_rtt", "--no-suggest"))
+
+    summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=10.0, console=_quiet(),
+                       on_ready=on_ready)
+    assert pings[0].returncode == 3, pings[0].stderr
+    report = json.loads(pings[0].stdout)
+    assert report["stable"] is False and report["delay_scale_margin"] < 1.0
+    for row in report["links"]:
+        assert 400.0 <= row["one_way_ms"]["median"] < 401.0, row
+    traj = read_truth(tmp_path / "run" / "truth.jsonl", cfg.robot_ids)
+    moved = np.linalg.norm(traj.pos - traj.pos[0], axis=-1).max()
+    assert moved < 0.02, moved  # UWB-free ground truth: the robots stayed put
+    assert summary["converged"] is False
+    for rid, robot in summary["per_robot"].items():
+        assert str(robot["state"]).startswith("margin:lost"), (rid, robot)
+        assert "over the margin" in str(robot["state"])
+        log = (tmp_path / "run" / "logs" / f"agent-{rid}.log").read_text()
+        assert "delay margin lost" in log
+    _assert_cleaned_up(tmp_path / "run")
