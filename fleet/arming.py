@@ -2,7 +2,8 @@
 
 Every agent publishes, in its diag, the effective delay tau_ij of each in-link: the
 largest age at use of j's States over the last second (transport, waiting for the
-step, with the clock offset applied) plus its own step time (p99).
+step, with the clock offset applied) plus its own step time (p99). The verdict takes
+each link's worst of the last :data:`HOLD_S` seconds.
 :class:`MarginWatch` collects those for the whole fleet from everyone's diag and runs
 the exact heterogeneous-delay verdict (:func:`fleet.margin.analyze_measured`) on them,
 so each agent knows whether the fleet as it runs now is inside the margin.
@@ -25,6 +26,7 @@ thread it would hold the GIL against the control loop.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import threading
@@ -44,7 +46,8 @@ log = logging.getLogger(__name__)
 Arming = Literal["strict", "warn", "off"]
 
 GRID_RATIO = 1.05
-MIN_INTERVAL_S = 2.0
+MIN_INTERVAL_S = 5.0
+HOLD_S = 10.0  # a link's delay for the verdict: its worst over this long
 REFRESH_S = 30.0  # a verdict at least this often while the delays are known
 STALE_S = 5.0  # a link's measurement older than this is unknown again
 
@@ -107,7 +110,9 @@ class MarginWatch:
         self.mode = mode
         self.links = tuple((d.source, d.target) for d in cfg.directed_links())
         self._lock = threading.Lock()
-        self._tau: dict[tuple[str, str], tuple[float, float]] = {}  # link -> (tau s, mono)
+        # link -> [(mono, tau s)] over the last HOLD_S: the verdict is for each link's
+        # worst recent delay, which moves far less than each second's worst
+        self._tau: dict[tuple[str, str], collections.deque[tuple[float, float]]] = {}
         self._verdict: MarginVerdict | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -129,7 +134,10 @@ class MarginWatch:
                     and tau >= 0
                     and (j, robot) in self.links
                 ):
-                    self._tau[(j, robot)] = (float(tau) / 1e3, now)
+                    q = self._tau.setdefault((j, robot), collections.deque())
+                    q.append((now, float(tau) / 1e3))
+                    while q and now - q[0][0] > HOLD_S:
+                        q.popleft()
 
     def verdict(self) -> MarginVerdict | None:
         with self._lock:
@@ -153,8 +161,12 @@ class MarginWatch:
         """The rounded-up fresh delays, and the links without a fresh measurement."""
         now = time.monotonic()
         with self._lock:
-            taus = dict(self._tau)
-        fresh = {k: quantize_up(t) for k, (t, at) in taus.items() if now - at <= STALE_S}
+            taus = {
+                k: max(t for _, t in q)
+                for k, q in self._tau.items()
+                if q and now - q[-1][0] <= STALE_S
+            }
+        fresh = {k: quantize_up(t) for k, t in taus.items()}
         missing = tuple(k for k in self.links if k not in fresh)
         return fresh, missing
 

@@ -95,10 +95,10 @@ def link_report(
         "samples": int(t.shape[0]),
         "lost": link.lost,
         "rtt_ms": _stats(rtt),
-        "one_way_ms": _stats(one_way),
+        "one_way_stats_ms": _stats(one_way),
         "forward_ms": _stats(forward) if mode == "clock" else None,
         "offset_ms": round(float(offset[best]), 4),
-        "delay_ms": round(delay, 4),
+        "one_way_ms": round(delay, 4),
         "sampling_ms": round(sampling_ms, 4),
         "processing_ms": round(processing_ms, 4),
         "tau_s": round(tau_ms / 1e3, 6),
@@ -131,7 +131,7 @@ def ping_report(
             proc = 0.0
         row = link_report(answer.links[d.source], mode, sampling_ms, float(proc), d.delay)
         if mode == "clock":
-            worst = min(row["one_way_ms"]["min"], row["forward_ms"]["min"])
+            worst = min(row["one_way_stats_ms"]["min"], row["forward_ms"]["min"])
             if worst < -CLOCK_SLACK_MS:
                 raise SurveyError(
                     f"{d.source}->{d.target}: a negative one-way delay ({worst:.1f} ms) with "

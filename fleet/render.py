@@ -163,33 +163,39 @@ def render_ping(r: dict[str, Any], out: Console, source: str) -> None:
         f"pings each in {r.get('duration_s', 0):.2f} s; k1 = {r['gains']['k1']:g}, "
         f"k2 = {r['gains']['k2']:g}"
     )
-    t = Table()
+    t = Table(caption=f"tau = one-way ({r['delay_estimate']}) + sampling + step, ms")
     for col in (
-        "link", "rtt min/med/p99/max ms", "one-way ms", "offset ms", "delay ms",
-        "+ sampling", "+ processing", "tau s", "paper tau s", "configured s",
+        "link",
+        "rtt min/med/max",
+        "offset",
+        "one-way",
+        "sampling",
+        "step",
+        "tau s",
+        "paper s",
+        "config s",
     ):
         t.add_column(col, justify="right")
     for row in r["links"]:
-        rtt, ow = row["rtt_ms"], row["one_way_ms"]
+        rtt = row["rtt_ms"]
         lost = f" ({row['lost']} lost)" if row["lost"] else ""
         t.add_row(
-            f"{row['from']} -> {row['to']}{lost}",
-            f"{rtt['min']:.2f}/{rtt['median']:.2f}/{rtt['p99']:.2f}/{rtt['max']:.2f}",
-            f"{ow['median']:.2f}",
+            f"{row['from']}->{row['to']}{lost}",
+            f"{rtt['min']:.1f}/{rtt['median']:.1f}/{rtt['max']:.1f}",
             f"{row['offset_ms']:+.2f}",
-            f"{row['delay_ms']:.2f}",
+            f"{row['one_way_ms']:.1f}",
             f"{row['sampling_ms']:.1f}",
-            f"{row['processing_ms']:.2f}",
-            f"{row['tau_s']:.4f}",
-            f"{row['paper_tau_s']:.4f}",
-            _num(row["configured_delay_s"], ".4f"),
+            f"{row['processing_ms']:.1f}",
+            f"{row['tau_s']:.3f}",
+            f"{row['paper_tau_s']:.3f}",
+            _num(row["configured_delay_s"], ".3f"),
         )
     out.print(t)
     mode = r["delay_estimate"]
     out.print(f"delay estimate [bold]{mode}[/]: {_ESTIMATE_NOTE[mode]}")
     out.print(
-        "tau = delay + the sender's sampling period + the receiver's step time (p99); the "
-        "paper's tau = max ping + processing"
+        "one-way: the worst sample; sampling: the sender's period; step: the receiver's "
+        "step time (p99); paper: max ping + processing, as the paper did"
     )
     for w in r.get("warnings", []):
         out.print(f"[yellow]warning:[/] {w}")

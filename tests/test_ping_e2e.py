@@ -78,7 +78,7 @@ def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
     assert len(report["links"]) == len(cfg.directed_links())
     for row in report["links"]:
         want_ms = row["configured_delay_s"] * 1e3
-        assert want_ms <= row["one_way_ms"]["median"] < want_ms + 1.0, row
+        assert want_ms <= row["one_way_stats_ms"]["median"] < want_ms + 1.0, row
         assert row["processing_ms"] > 0.0  # the receiving agent's own step time
         assert row["sampling_ms"] == 20.0
         assert row["lost"] == 0
@@ -110,7 +110,7 @@ def test_strict_arming_keeps_a_fleet_with_too_slow_links_still(tmp_path: Path) -
     report = json.loads(pings[0].stdout)
     assert report["stable"] is False and report["delay_scale_margin"] < 1.0
     for row in report["links"]:
-        assert 400.0 <= row["one_way_ms"]["median"] < 401.0, row
+        assert 400.0 <= row["one_way_stats_ms"]["median"] < 401.0, row
     traj = read_truth(tmp_path / "run" / "truth.jsonl", cfg.robot_ids)
     moved = np.linalg.norm(traj.pos - traj.pos[0], axis=-1).max()
     assert moved < 0.02, moved  # UWB-free ground truth: the robots stayed put

@@ -129,13 +129,13 @@ def test_symmetric_links_measured_within_a_millisecond(delay_ms: float) -> None:
         for row in report["links"]:
             assert row["samples"] == 10 and row["lost"] == 0
             # proxy + two Zenoh hops add a few tenths of a ms per direction
-            assert delay_ms <= row["one_way_ms"]["median"] < delay_ms + 1.0, row
+            assert delay_ms <= row["one_way_stats_ms"]["median"] < delay_ms + 1.0, row
             assert 2 * delay_ms <= row["rtt_ms"]["median"] < 2 * delay_ms + 2.0, row
             assert abs(row["offset_ms"]) < 1.0, row  # one host, one clock
             assert row["sampling_ms"] == 20.0 and row["processing_ms"] == PROCESSING_MS
             want = {"rtt": row["rtt_ms"]["max"], "half_rtt": row["rtt_ms"]["max"] / 2,
-                    "clock": row["one_way_ms"]["max"]}[mode]
-            assert row["delay_ms"] == pytest.approx(want, abs=1e-3)
+                    "clock": row["one_way_stats_ms"]["max"]}[mode]
+            assert row["one_way_ms"] == pytest.approx(want, abs=1e-3)
             assert row["tau_s"] == pytest.approx((want + 20.0 + PROCESSING_MS) / 1e3, abs=1e-5)
             assert row["paper_tau_s"] == pytest.approx(
                 (row["rtt_ms"]["max"] + PROCESSING_MS) / 1e3, abs=1e-5
@@ -150,14 +150,14 @@ def test_asymmetric_pair_clock_mode_sees_each_direction() -> None:
     assert failures == {}
     cfg = _cfg(0.025)
     clock = {(r["from"], r["to"]): r for r in ping_report(cfg, answers, "clock")["links"]}
-    assert 40.0 <= clock[("r1", "r2")]["one_way_ms"]["median"] < 41.0
-    assert 10.0 <= clock[("r2", "r1")]["one_way_ms"]["median"] < 11.0
+    assert 40.0 <= clock[("r1", "r2")]["one_way_stats_ms"]["median"] < 41.0
+    assert 10.0 <= clock[("r2", "r1")]["one_way_stats_ms"]["median"] < 11.0
     # and the other direction of each exchange (the query's way) is the other delay
     assert 10.0 <= clock[("r1", "r2")]["forward_ms"]["median"] < 11.0
     half = ping_report(cfg, answers, "half_rtt")
     assert half["delay_estimate"] == "half_rtt"
     for row in half["links"]:
-        assert 25.0 <= row["one_way_ms"]["median"] < 26.0, row
+        assert 25.0 <= row["one_way_stats_ms"]["median"] < 26.0, row
         assert row["forward_ms"] is None
         # NTP reads the asymmetry as a clock offset of half of it (15 ms)
         assert abs(abs(row["offset_ms"]) - 15.0) < 1.0, row
@@ -170,10 +170,10 @@ def test_jitter_is_bracketed_by_max_and_p99() -> None:
     with survey_pair(imp, imp) as pair:
         answers, _ = pair.survey(SurveyRequest(samples=40, warmup_s=0.0, rate_hz=50.0))
     row = link_report(answers["r2"].links["r1"], "clock", 20.0, 0.0)
-    ow = row["one_way_ms"]
+    ow = row["one_way_stats_ms"]
     assert ow["min"] >= 15.0 - 0.5 and ow["max"] <= 25.0 + 1.5, ow
     assert ow["min"] < 19.0 < 21.0 < ow["p99"] <= ow["max"], ow
-    assert row["delay_ms"] == ow["max"]  # the verdict takes the worst sample
+    assert row["one_way_ms"] == ow["max"]  # the verdict takes the worst sample
 
 
 @pytest.mark.parametrize("offset_s", [2.0, -2.0])
@@ -192,7 +192,7 @@ def test_clock_offset_is_estimated_and_one_way_stays_right(offset_s: float) -> N
     assert abs(rows[("r1", "r2")]["offset_ms"] + offset_s * 1e3) < 1.0
     assert abs(rows[("r2", "r1")]["offset_ms"] - offset_s * 1e3) < 1.0
     for row in rows.values():
-        assert 30.0 <= row["one_way_ms"]["median"] < 31.0, row
+        assert 30.0 <= row["one_way_stats_ms"]["median"] < 31.0, row
     assert report["warnings"] == []
     with pytest.raises(SurveyError, match="clocks are not synchronised"):
         ping_report(cfg, answers, "clock")
