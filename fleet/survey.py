@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import random
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -64,6 +65,9 @@ MAX_RATE_HZ = 200.0
 MAX_SIZE = MAX_MESSAGE_BYTES - 64
 """Largest ping payload (``--size``): a ping must stay under the wire's size limit."""
 MAX_SAMPLES = 1000
+PING_TIMEOUT_S = 3.0
+"""A ping not answered within this is lost (pings are pipelined, so a long timeout costs
+nothing but the survey's end on a link that lost some)."""
 _PING_OVERHEAD = 12  # msgpack bytes of {"t1_ns": int, "pad": b""} around the padding
 
 
@@ -211,7 +215,7 @@ class SurveyResponder:
         longer than the pacing), then every reply awaited."""
         pad = request.pad()
         period = 1.0 / request.rate_hz
-        timeout = max(1.0, 4.0 * period)
+        timeout = PING_TIMEOUT_S
         lock = threading.Lock()
         all_done = threading.Event()
         times: list[PingTimes] = []
@@ -225,7 +229,9 @@ class SurveyResponder:
                 if state["measuring"] and state["done"] == state["sent"]:
                     all_done.set()
 
-        start = time.monotonic()
+        # a random phase, so that the agents asked at the same instant do not all ping
+        # (and all answer) in the same millisecond, every period
+        start = time.monotonic() + random.uniform(0.0, period)
         n_warm = round(request.warmup_s * request.rate_hz)
         for k in range(n_warm + request.samples):
             if self._stop.is_set():

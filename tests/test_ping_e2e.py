@@ -35,6 +35,28 @@ def _quiet() -> Console:
     return Console(file=StringIO(), width=120)
 
 
+def _wait_links_up(fleet: LocalFleet, timeout_s: float = 30.0) -> None:
+    """Until every agent's diag shows States from each of its in-neighbours: the demo
+    is "up" once every agent's liveliness token is seen, which can be before every
+    proxied pair has connected (a survey then finds the link down: its pings lost)."""
+    from fleet.bus import Bus, isolated_config
+
+    eps = list(json.loads(fleet.endpoints_path.read_text())["robots"].values())
+    latest: dict[str, dict[str, Any]] = {}
+    with Bus(fleet.cfg.key_prefix, None, isolated_config(["tcp/127.0.0.1:0"], eps)) as bus:
+        bus.subscribe_diag(lambda rid, d: latest.__setitem__(rid, d))
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            snap = dict(latest)
+            if len(snap) == len(fleet.cfg.robots) and all(
+                nb.get("states", 0) > 0 for d in snap.values()
+                for nb in d.get("neighbours", {}).values()
+            ):
+                return
+            time.sleep(0.2)
+    raise AssertionError(f"the fleet's links did not all come up in {timeout_s:g} s")
+
+
 def _ping(fleet: LocalFleet, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "fleet.cli", "ping", "--config", str(fleet.config_path),
@@ -62,7 +84,7 @@ def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
     pings: dict[str, subprocess.CompletedProcess[str]] = {}
 
     def on_ready(fleet: LocalFleet) -> None:
-        time.sleep(2.0)  # let the loops run, so that their step times are measured
+        _wait_links_up(fleet)
         pings["clock"] = _ping(fleet, "--delay-estimate", "clock")
         pings["rtt"] = _ping(fleet, "--no-suggest")
 
@@ -102,6 +124,7 @@ def test_strict_arming_keeps_a_fleet_with_too_slow_links_still(tmp_path: Path) -
     pings: list[subprocess.CompletedProcess[str]] = []
 
     def on_ready(fleet: LocalFleet) -> None:
+        _wait_links_up(fleet)
         pings.append(_ping(fleet, "--delay-estimate", "half_rtt", "--no-suggest"))
 
     summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=10.0, console=_quiet(),
@@ -110,7 +133,9 @@ def test_strict_arming_keeps_a_fleet_with_too_slow_links_still(tmp_path: Path) -
     report = json.loads(pings[0].stdout)
     assert report["stable"] is False and report["delay_scale_margin"] < 1.0
     for row in report["links"]:
-        assert 400.0 <= row["one_way_stats_ms"]["median"] < 401.0, row
+        # (accuracy is tests/test_survey.py's; here 4 agents and the emulator load it)
+        assert row["lost"] == 0, row
+        assert 400.0 <= row["one_way_stats_ms"]["median"] < 405.0, row
     traj = read_truth(tmp_path / "run" / "truth.jsonl", cfg.robot_ids)
     moved = np.linalg.norm(traj.pos - traj.pos[0], axis=-1).max()
     assert moved < 0.02, moved  # UWB-free ground truth: the robots stayed put
