@@ -146,3 +146,44 @@ def test_strict_arming_keeps_a_fleet_with_too_slow_links_still(tmp_path: Path) -
         log = (tmp_path / "run" / "logs" / f"agent-{rid}.log").read_text()
         assert "delay margin lost" in log
     _assert_cleaned_up(tmp_path / "run")
+
+
+@pytest.mark.timeout(150)
+def test_strict_arming_stops_the_fleet_when_the_margin_is_lost_while_moving(
+    tmp_path: Path,
+) -> None:
+    """A 4-ring at 50 ms (margin x5) starts and moves; then every link is slowed to 400 ms
+    through the netem control socket (x1.56 over the exact margin). Within a few seconds
+    (1 s of diag, the 10 s worst-of window rising at once, a verdict at most every 5 s)
+    every robot holds on ``margin:lost`` and stays still to the end."""
+    from sim_hw.netem_control import control, parse_address
+
+    cfg = parse_config(_ring4("lose-margin", 0.05, 'arming = "strict"'), "ring4-lose")
+    slowed: list[float] = []
+
+    def on_ready(fleet: LocalFleet) -> None:
+        _wait_links_up(fleet)
+        time.sleep(4.0)  # moving
+        address = parse_address(json.loads(fleet.netem_path.read_text())["netem_control"])
+        reply = control(address, {"cmd": "set", "link": "*", "forward": {"delay_ms": 400.0},
+                                  "backward": {"delay_ms": 400.0}})
+        assert reply["ok"] is True, reply
+        slowed.append(time.time())
+
+    summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=25.0, console=_quiet(),
+                       on_ready=on_ready)
+    traj = read_truth(tmp_path / "run" / "truth.jsonl", cfg.robot_ids)
+    speeds = np.linalg.norm(traj.vel, axis=-1).max(axis=1)  # fastest robot, per sample
+    before = traj.t < slowed[0]
+    assert speeds[before].max() > 0.05, "the fleet never moved before the links were slowed"
+    still = speeds < 0.01
+    # the first time after the slow-down from which every robot stays still to the end
+    moving_after = np.nonzero(~still & ~before)[0]
+    stopped_at = traj.t[moving_after[-1] + 1] if moving_after.size else slowed[0]
+    print(f"held {stopped_at - slowed[0]:.1f} s after the links were slowed")
+    assert stopped_at - slowed[0] < 15.0
+    assert traj.t[-1] - stopped_at > 3.0  # and stayed still for the rest of the run
+    for rid, robot in summary["per_robot"].items():
+        assert str(robot["state"]).startswith("margin:lost"), (rid, robot)
+        assert (robot["hold_reasons"] or {}).get("margin", 0) >= 1, robot
+    _assert_cleaned_up(tmp_path / "run")
