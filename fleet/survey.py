@@ -9,7 +9,13 @@ asker (``fleet ping``, :mod:`fleet.ping_report`) decides how to read them::
     reply    {"id": "r2", "t_ns": .., "rate_hz": control rate,
               "processing_ms": {"p50", "p99", "max", "n"},    # the agent's step time
               "links": {"r1": {"times": [[t1, t2, t3, t4], ...], "lost": k,
-                               "age_ms": .., "age_max_ms": ..}}}
+                               "age_ms": .., "age_max_ms": ..,
+                               "summary": {"rtt_ms": {min, median, p99, max},
+                                           "one_way_stats_ms": .., "offset_ms": .., ...}}}}
+
+``summary`` is :func:`fleet.ping_report.link_report` of the link in ``half_rtt`` mode
+(the 4-timestamp method), for clients other than ``fleet ping``, which recomputes it
+from ``times`` in the mode it was asked for.
 
 Robot i surveys its *in*-neighbours j (the robots whose States it uses): i asks, j
 answers, so the reply travels j -> i, the direction of the link's data. t1 and t4
@@ -251,18 +257,34 @@ class SurveyResponder:
         return got, request.samples - len(got)
 
     def _encode(self, links: dict[str, tuple[list[PingTimes], int]]) -> bytes:
+        from fleet.ping_report import link_report
+
         ages = self._ages()
+        processing = self._processing()
+        proc_ms = processing.get("p99") or 0.0
+        summaries = {
+            j: link_report(
+                LinkSamples(j, self.robot_id, tuple(times), lost, None, None),
+                "half_rtt",
+                1e3 / self.control_rate_hz,
+                proc_ms,
+            )
+            for j, (times, lost) in links.items()
+            if times
+        }
         body = {
             "id": self.robot_id,
             "t_ns": self.bus.clock(),
             "rate_hz": self.control_rate_hz,
-            "processing_ms": self._processing(),
+            "processing_ms": processing,
             "links": {
                 j: {
                     "times": [list(t) for t in times],
                     "lost": lost,
                     "age_ms": ages.get(j, (None, None))[0],
                     "age_max_ms": ages.get(j, (None, None))[1],
+                    # for any Zenoh client: RTT stats, the NTP one-way delay and offset
+                    "summary": summaries.get(j),
                 }
                 for j, (times, lost) in links.items()
             },

@@ -245,3 +245,77 @@ def test_survey_is_paced_and_pipelined() -> None:
     assert np.median(gaps) == pytest.approx(40.0, abs=2.0)
     assert gaps.min() > 30.0
     assert took < 2.0, took
+
+
+THREE_TOML = """
+[fleet]
+name = "surveytest"
+rate_hz = 50
+[[robots]]
+id = "r1"
+[[robots]]
+id = "r2"
+[[robots]]
+id = "r3"
+[[links]]
+from = "r1"
+to = "r2"
+delay = 0.02
+both_ways = true
+[[links]]
+from = "r2"
+to = "r3"
+delay = 0.02
+"""
+
+
+def _endpoints_file(tmp_path: Any, pair: Pair) -> str:
+    """An endpoints.json naming the pair's two sessions (as `fleet demo` writes it)."""
+    import json
+
+    eps = {}
+    for rid, bus in (("r1", pair.r1), ("r2", pair.r2)):
+        listen = bus._config.get_json("listen/endpoints")
+        eps[rid] = json.loads(listen)[0]
+    path = tmp_path / "endpoints.json"
+    path.write_text(json.dumps({"robots": eps}))
+    return str(path)
+
+
+def test_fleet_ping_cli_table_json_and_a_missing_agent(
+    tmp_path: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The command itself: the table, --json, and exit 1 naming the robot that did not
+    answer (r3 has an in-link but no agent)."""
+    import json
+
+    from fleet.cli import main
+
+    imp = Impairment(delay_ms=20.0)
+    with survey_pair(imp, imp) as pair:
+        endpoints = _endpoints_file(tmp_path, pair)
+        cfg_path = tmp_path / "pair.toml"
+        cfg_path.write_text(PAIR_TOML.format(delay=0.02))
+        code = main(["ping", "--config", str(cfg_path), "--endpoints", endpoints, "-n", "5",
+                     "--delay-estimate", "half_rtt", "--json"])
+        out = json.loads(capsys.readouterr().out)
+        assert code == 0 and out["stable"] is True
+        assert {(r["from"], r["to"]) for r in out["links"]} == {("r1", "r2"), ("r2", "r1")}
+        for key in ("paper_tau_max", "exact_tau_max", "stable", "delay_scale_margin"):
+            assert key in out
+        for row in out["links"]:
+            for key in ("rtt_ms", "one_way_ms", "processing_ms", "tau_s"):
+                assert key in row
+            assert set(row["rtt_ms"]) >= {"min", "median", "max"}
+        code = main(["ping", "--config", str(cfg_path), "--endpoints", endpoints, "-n", "5"])
+        table = capsys.readouterr().out
+        assert code == 0 and "r1->r2" in table and "stable" in table and "rtt" in table
+        three = tmp_path / "three.toml"
+        three.write_text(THREE_TOML)
+        code = main(["ping", "--config", str(three), "--endpoints", endpoints, "-n", "3",
+                     "--timeout", "2"])
+        err = capsys.readouterr().err
+        assert code == 1
+        assert "r3 did not answer within 2 s" in err and len(err.strip().splitlines()) == 1
+    code = main(["ping", "--config", str(cfg_path), "--size", "100000"])
+    assert code == 2 and "--size" in capsys.readouterr().err
