@@ -29,6 +29,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Mapping
@@ -38,6 +39,7 @@ from multiprocessing import get_context
 from typing import Any, Literal
 
 from fleet.config import FleetConfig
+from fleet.procs import worker_init
 
 __all__ = ["GRID_RATIO", "MIN_INTERVAL_S", "MarginVerdict", "MarginWatch", "quantize_up"]
 
@@ -208,7 +210,12 @@ class MarginWatch:
             due = self._needs_verdict(delays, last) or now - last_start >= REFRESH_S
             if due and now - last_start >= MIN_INTERVAL_S:
                 if self._pool is None:
-                    self._pool = ProcessPoolExecutor(1, mp_context=get_context("spawn"))
+                    self._pool = ProcessPoolExecutor(
+                        1,
+                        mp_context=get_context("spawn"),
+                        initializer=worker_init,
+                        initargs=(os.getpid(),),
+                    )
                 pending = self._pool.submit(_verdict_job, self.cfg, delays)
                 pending_for = delays
                 last, last_start = delays, now

@@ -32,7 +32,6 @@ a ``kill -9`` of the demo leaves processes behind.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import json
 import logging
 import os
@@ -48,6 +47,7 @@ from typing import IO, Any, Self
 
 from fleet.config import FleetConfig, to_toml
 from fleet.errors import FleetError
+from fleet.procs import die_with_parent
 
 __all__ = ["LOCALHOST", "LocalFleet", "PairLink", "free_port", "plan_links", "write_json_atomic"]
 
@@ -56,7 +56,6 @@ log = logging.getLogger(__name__)
 LOCALHOST = "127.0.0.1"
 _START_TIMEOUT_S = 30.0
 _STOP_TIMEOUT_S = 8.0
-_PR_SET_PDEATHSIG = 1
 
 # Fast reconnects: agents start together, so the first connect to a peer that does not
 # listen yet fails; Zenoh's default retry waits a second and more.
@@ -111,14 +110,6 @@ def plan_links(cfg: FleetConfig) -> list[PairLink]:
                 )
             )
     return out
-
-
-def _die_with_parent() -> None:
-    # Runs in the child between fork and exec: ask the kernel for SIGTERM when the
-    # parent goes, however it goes. Linux only; elsewhere stop() is the only cleanup.
-    with contextlib.suppress(Exception):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def _fleet_cmd(*args: str) -> list[str]:
@@ -339,7 +330,7 @@ class LocalFleet:
             # Own session: a Ctrl-C in the terminal reaches the demo alone, which then
             # stops the children in order.
             start_new_session=True,
-            preexec_fn=_die_with_parent,  # only a prctl call, no locks taken
+            preexec_fn=die_with_parent,  # only a prctl call, no locks taken
         )
         child = _Child(name, proc, log_path, log_file)
         self._children.append(child)
