@@ -294,8 +294,8 @@ class Agent:
             self.stats.overruns = 0
 
     def processing_ms(self) -> dict[str, Any]:
-        """The step time (sensing to wheel command) over the timing window: ``p50``,
-        ``p99``, ``max`` (ms, ``None`` before the first step) and ``n``."""
+        """The step time (sensing to wheel command) over the last PROCESSING_WINDOW_S:
+        ``p50``, ``p99``, ``max`` (ms, ``None`` before the first step) and ``n``."""
         with self._lock:
             values = self._processing.values()
         stats = percentiles_ms(values)

@@ -5,8 +5,10 @@ The agent publishes one diag message a second (a msgpack map, like the State)::
     {"id": "r1", "t_ns": ..., "seq": n, "rate_hz": 50.0, "window_s": 60.0,
      "loop": {"loops", "overruns", "period_ms": {"mean", "p50", "p99", "max"},
               "jitter_ms": {"p50", "p99", "max"}},
-     "neighbours": {"r2": {"age_ms": .., "age_max_ms": .., "latency_ms": .., "offset_ms": ..,
-                           "rtt_ms": .., "states": n}},
+     "neighbours": {"r2": {"age_ms": .., "age_max_ms": .., "tau_ms": .., "latency_ms": ..,
+                           "offset_ms": .., "rtt_ms": .., "states": n}},
+     "processing_ms": {"p50", "p99", "max", "n"},
+     "margin": {"arming", "stable", "delay_scale_margin", "reason", "verdicts"},
      "drops": {"<reason>": n, ...},
      "safety": {"driving": bool, "reason": str, "stops": n,
                 "reasons": {...}, "actions": {"fence": n, "separation": n, ...}},
@@ -18,7 +20,10 @@ buffer, so a long run stays bounded). ``age_ms`` is how old neighbour j's State 
 the controller used it, averaged over the last second: the effective delay tau_ij the
 loop actually saw (transport + waiting for the next step), the quantity the stability
 verdict is about; ``latency_ms`` is publish-to-receipt on the receiver's clock after the
-clock offset is applied. Values that were never measured are ``None``.
+clock offset is applied; ``tau_ms`` is ``age_max_ms`` plus the step time's p99, the
+link's effective delay for the online verdict (``margin``: :mod:`fleet.arming`).
+``processing_ms`` is the step time, sensing to wheel command, over the last 10 s.
+Values that were never measured are ``None``.
 """
 
 from __future__ import annotations
