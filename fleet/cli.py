@@ -336,6 +336,41 @@ def build_parser() -> argparse.ArgumentParser:
     _add_zenoh_flags(pg, tool=True)
     pg.set_defaults(func=cmd_ping)
 
+    mon = sub.add_parser(
+        "monitor",
+        help="the running fleet live: links by their share of the stability margin, "
+        "formation error, safety states",
+        description="Join a running fleet (the [zenoh] section, the Zenoh flags, or "
+        "--endpoints) and show it live on stderr: every robot's position, safety state, "
+        "arming verdict, loop jitter and when it was last heard from; every link's "
+        "effective delay tau (from its receiver's diag: largest age at use over the last "
+        "second + step time) coloured by its share of the stability margin (green < 0.7, "
+        "yellow < 1, red >= 1: the larger of the fleet's share 1/delay_scale_margin and "
+        "tau / the uniform-delay margin); the formation error from the poses; and the "
+        "verdict on the measured delays, recomputed every second. Runs until Ctrl-C "
+        "(exit 130; SIGTERM too) or for --duration seconds. --once waits until every "
+        "robot has sent two diags (the first covers the second in which the monitor "
+        "joined) and every link is measured, prints one snapshot and exits (1 naming "
+        "the silent robots or unmeasured links after --timeout). Exit 3 when the last "
+        "verdict is not stable (unknown counts as not stable), 0 otherwise.",
+    )
+    _add_config(mon)
+    mon_when = mon.add_mutually_exclusive_group()
+    mon_when.add_argument(
+        "--duration", type=_positive(float), metavar="SECONDS",
+        help="stop after this many seconds (default: run until Ctrl-C)",
+    )
+    mon_when.add_argument(
+        "--once", action="store_true",
+        help="wait for every robot's diags and every link's delay, print one snapshot, exit",
+    )
+    mon.add_argument(
+        "--timeout", type=_positive(float), default=10.0, metavar="SECONDS",
+        help="--once: give up after this long (default 10 s)",
+    )
+    _add_zenoh_flags(mon, tool=True)
+    mon.set_defaults(func=cmd_monitor)
+
     dm = sub.add_parser(
         "demo",
         help="the main job: a whole fleet on emulated hardware, live view, summary, plot",
@@ -546,6 +581,53 @@ def cmd_ping(args: argparse.Namespace) -> int:
 
             render_suggestion(suggestion, out)
     return EXIT_OK if report["stable"] else EXIT_UNSTABLE
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    import signal
+
+    from fleet.monitor import FleetMonitor, render, wait_complete, watch
+
+    cfg = _load(args)
+    zconf = _tool_zenoh(args, cfg)
+    err = Console(stderr=True)
+
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM ends the monitor as Ctrl-C does
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    interrupted = False
+    try:
+        with FleetMonitor(cfg, zconf) as monitor:
+            if args.once:
+                with err.status("waiting for every robot's diag", spinner="dots") \
+                        if err.is_terminal else nullcontext():
+                    complete = wait_complete(monitor, args.timeout)
+                if not complete:
+                    silent = monitor.silent()
+                    if silent:
+                        raise FleetError(
+                            f"no diag within {args.timeout:g} s from " + ", ".join(silent)
+                        )
+                    lost = [f"{a}->{b}" for a, b in monitor.measured()[1]]
+                    if lost:
+                        raise FleetError(
+                            f"links not measured within {args.timeout:g} s: " + ", ".join(lost)
+                        )
+                    raise FleetError(f"only one diag within {args.timeout:g} s from "
+                                     + ", ".join(monitor.silent(2)))
+                snap = monitor.snapshot()
+                if not args.json:
+                    Console().print(render(snap))
+            else:
+                snap, interrupted = watch(monitor, err, args.duration)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if args.json:
+        _emit_json(snap)
+    if interrupted:
+        return 130
+    return EXIT_OK if snap["verdict"]["stable"] is True else EXIT_UNSTABLE
 
 
 def _peak_speed_sim(cfg: FleetConfig) -> float:
