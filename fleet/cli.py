@@ -458,10 +458,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return EXIT_OK if configured_delays_stable(report) else EXIT_UNSTABLE
 
 
-def _tool_zenoh(args: argparse.Namespace, cfg: FleetConfig) -> Any:
-    """The Zenoh config of a tool session (ping, monitor): ``--endpoints`` connects to
-    every agent listed, scouting off, as the demo's own observer does; otherwise the
-    [zenoh] section and Zenoh's flags."""
+def _zenoh_from_args(args: argparse.Namespace, cfg: FleetConfig) -> Any:
+    """The Zenoh config from :func:`_add_zenoh_flags`' flags: for a tool (ping, monitor),
+    ``--endpoints`` connects to every agent listed, scouting off, as the demo's own
+    observer does; otherwise the [zenoh] section and Zenoh's flags."""
     import zenoh
 
     from fleet.bus import isolated_config, zenoh_config
@@ -528,7 +528,7 @@ def cmd_ping(args: argparse.Namespace) -> int:
     err = Console(stderr=True)
     started = time.monotonic()
     answered: list[str] = []
-    with Bus(cfg.key_prefix, None, _tool_zenoh(args, cfg)) as bus:
+    with Bus(cfg.key_prefix, None, _zenoh_from_args(args, cfg)) as bus:
         result: list[Any] = []
         worker = threading.Thread(
             target=lambda: result.append(
@@ -589,7 +589,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     from fleet.monitor import FleetMonitor, render, wait_complete, watch
 
     cfg = _load(args)
-    zconf = _tool_zenoh(args, cfg)
+    zconf = _zenoh_from_args(args, cfg)
     err = Console(stderr=True)
 
     def on_term(signum: int, frame: object) -> None:
@@ -835,7 +835,6 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     from firmware_iface.errors import FirmwareError
     from fleet.agent import Agent
-    from fleet.bus import zenoh_config
 
     cfg = _load(args)
     if args.robot not in cfg.robot_ids:
@@ -852,18 +851,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         format="%(asctime)s %(levelname)s %(message)s",
         stream=sys.stderr,
     )
-    try:
-        zconf = zenoh_config(
-            cfg.zenoh,
-            mode=args.mode,
-            connect=args.connect,
-            listen=args.listen,
-            multicast_scouting=False if args.no_multicast_scouting else None,
-            gossip_scouting=False if args.no_gossip_scouting else None,
-            config_file=args.zenoh_config,
-        )
-    except zenoh.ZError as exc:
-        raise FleetError(f"bad Zenoh settings: {exc}") from None
+    zconf = _zenoh_from_args(args, cfg)
     if not math.isfinite(args.clock_offset_ms):
         raise FleetError(f"--clock-offset-ms {args.clock_offset_ms}: give a finite number")
     agent = Agent(
