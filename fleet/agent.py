@@ -639,11 +639,13 @@ class _Loop:
         reason = self.motor_reason(now)
         seen = a._snapshot()
         neighbours, nb_reason = a._neighbours(seen)
-        # Ages are the links' effective delays whether or not the robot moves: strict
-        # arming judges them before the start.
+        # Ages are the links' effective delays whether or not the robot moves (strict
+        # arming judges them before the start), but a stale State is a link down, which
+        # holds the robot anyway, not a delay.
         with a._lock:
             for j, got in neighbours.items():
-                a._nb[j].ages.append(now - got.t)
+                if now - got.t <= sf.neighbour_stale_s:
+                    a._nb[j].ages.append(now - got.t)
         if not reason:
             if est is None:
                 reason = NO_POSITION

@@ -146,8 +146,18 @@ class MarginWatch:
             return self._verdict
 
     def start(self) -> MarginWatch:
+        """Start the worker process and the checking thread. Call it before the robot
+        moves: starting a process mid-run stalled an agent's loop for half a second."""
         if self.mode == "off":
             return self
+        self._pool = ProcessPoolExecutor(
+            1,
+            mp_context=get_context("spawn"),
+            initializer=worker_init,
+            initargs=(os.getpid(),),
+        )
+        # the worker imports numpy and the analysis now, while the fleet gets ready
+        self._pool.submit(_verdict_job, self.cfg, {})
         self._thread = threading.Thread(target=self._run, name="margin-watch", daemon=True)
         self._thread.start()
         return self
@@ -209,13 +219,7 @@ class MarginWatch:
             now = time.monotonic()
             due = self._needs_verdict(delays, last) or now - last_start >= REFRESH_S
             if due and now - last_start >= MIN_INTERVAL_S:
-                if self._pool is None:
-                    self._pool = ProcessPoolExecutor(
-                        1,
-                        mp_context=get_context("spawn"),
-                        initializer=worker_init,
-                        initargs=(os.getpid(),),
-                    )
+                assert self._pool is not None
                 pending = self._pool.submit(_verdict_job, self.cfg, delays)
                 pending_for = delays
                 last, last_start = delays, now
