@@ -86,6 +86,16 @@ DiagCallback = Callable[[str, dict[str, Any]], object]
 AliveCallback = Callable[[str, bool], object]
 
 
+def _direct(fn: Callable[[Any], object]) -> Any:
+    """``fn`` as a Zenoh callback run on the Zenoh thread that received the sample, query
+    or reply (``indirect=False``). By default zenoh-python hands every message to one
+    Python thread per subscriber/queryable/get and wakes it: a thread switch and a GIL
+    hand-off per message, which measured 60-90 us of CPU and 0.05-0.1 ms of latency per
+    State on a 2-core VM. The callbacks here only decode, check and store (DESIGN.md
+    pitfalls), so running them in place is what keeps them short."""
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
 def zenoh_config(
     section: ZenohSection,
     *,
@@ -198,7 +208,9 @@ class Bus:
             self._diag_publisher = session.declare_publisher(diag_key(self.prefix, self.robot_id))
             self._pose_publisher = session.declare_publisher(pose_key(self.prefix, self.robot_id))
             self._declared.append(
-                session.declare_queryable(ping_key(self.prefix, self.robot_id), self._on_ping)
+                session.declare_queryable(
+                    ping_key(self.prefix, self.robot_id), _direct(self._on_ping)
+                )
             )
             self._declared.append(
                 session.liveliness().declare_token(alive_key(self.prefix, self.robot_id))
@@ -315,8 +327,13 @@ class Bus:
             keys = [
                 (state_key if kind == "state" else pose_key)(self.prefix, s) for s in senders
             ]
+        # This session's own publications are skipped below anyway; REMOTE spares the
+        # local delivery (every agent takes every pose, its own included).
+        origin = zenoh.Locality.ANY if include_self else zenoh.Locality.REMOTE
         for key in keys:
-            self._declared.append(session.declare_subscriber(key, on_sample))
+            self._declared.append(
+                session.declare_subscriber(key, _direct(on_sample), allowed_origin=origin)
+            )
 
     def publish_diag(self, payload: bytes) -> None:
         """Publish this robot's diagnostics (an encoded :mod:`fleet.diag` map)."""
@@ -411,7 +428,7 @@ class Bus:
 
         session.get(
             ping_key(self.prefix, peer_id),
-            on_reply,
+            _direct(on_reply),
             payload=encode_ping_query(PingQuery(t1)),
             timeout=timeout_s,
         )
