@@ -70,7 +70,12 @@ from fleet.controller import ConsensusController, ControllerParams, Link, TimedS
 from fleet.diag import RingStats, encode_diag, percentiles_ms
 from fleet.errors import FleetError
 from fleet.estimator import PlanarEstimator
-from fleet.kinematics import OmniGeometry, limit_wheel_speeds, wheels_to_world, world_to_wheels
+from fleet.kinematics import (
+    OmniGeometry,
+    limit_wheel_speeds3,
+    wheels_to_world_xy,
+    world_to_wheels_xy,
+)
 from fleet.messages import SeqFilter, State
 from fleet.safety import Fence, guard_velocity
 
@@ -263,7 +268,8 @@ class Agent:
                 return out, f"{CLOCK_SYNC}:{j}"
             s = got.state
             t_ns = s.t_ns - offset - self._wall_minus_mono_ns
-            out[j] = TimedState(t_ns / 1e9, np.array(s.pos), np.array(s.vel))
+            (x0, x1), (v0, v1) = s.pos, s.vel
+            out[j] = TimedState.of_floats(t_ns / 1e9, x0, x1, v0, v1)
         return out, ""
 
     def neighbour_states(self) -> int:
@@ -499,10 +505,12 @@ class _Loop:
                     _wrap_i32(x - y) * self.rad_per_tick / dt
                     for x, y in zip(enc.message.ticks, last.message.ticks, strict=True)
                 ]
-                vel, omega = wheels_to_world(wheels, self.heading, self.geometry)
-                self.heading = _wrap_angle(self.heading + float(omega) * dt)
+                vx, vy, omega = wheels_to_world_xy(
+                    wheels[0], wheels[1], wheels[2], self.heading, self.geometry
+                )
+                self.heading = _wrap_angle(self.heading + omega * dt)
                 if self.estimator.initialized:
-                    self.estimator.update_velocity(enc.host_ns / 1e9, vel)
+                    self.estimator.update_velocity(enc.host_ns / 1e9, (vx, vy))
                 a.stats.encoder_reports += 1
             self.last_enc = enc
         reading = self.poller.latest()
@@ -545,15 +553,15 @@ class _Loop:
         # after sensing; the State goes out first, so its stamp is when it leaves (its
         # "ready" is the last step's verdict: one period late, which only delays a start).
         now = time.monotonic()
-        est = None if not self.estimator.initialized else self.estimator.estimate(now)
+        est = None if not self.estimator.initialized else self.estimator.estimate_xy(now)
         if est is not None:
             self.seq += 1
             state = State(
                 a.robot_id,
                 self.seq,
                 round(now * 1e9) + a._wall_minus_mono_ns,
-                (float(est.x[0]), float(est.x[1])),
-                (float(est.v[0]), float(est.v[1])),
+                (est[0], est[1]),
+                (est[2], est[3]),
                 ready=self.ready,
                 go_ns=0 if self.go_mono is None else self.go_wall_ns(),
             )
@@ -592,14 +600,16 @@ class _Loop:
             log.info("%s: driving", a.robot_id)
         a.stats.stopped = False
         a.stats.stop_reason = ""
-        out = self.controller.step(now, est.x, est.v, neighbours)
-        others = [
-            np.array(g.state.pos) + np.array(g.state.vel) * (now - g.rx_mono)
-            for rid, g in seen.items()
-            if rid != a.robot_id and now - g.rx_mono <= sf.neighbour_stale_s
-        ]
+        x0, x1, v0, v1 = est
+        out = self.controller.step(now, (x0, x1), (v0, v1), neighbours)
+        others = []
+        for rid, g in seen.items():
+            dt_seen = now - g.rx_mono
+            if rid != a.robot_id and dt_seen <= sf.neighbour_stale_s:
+                (px, py), (pvx, pvy) = g.state.pos, g.state.vel
+                others.append((px + pvx * dt_seen, py + pvy * dt_seen))
         guarded = guard_velocity(
-            out.v_cmd, est.x, a.fence, others, sf.min_separation, sf.max_accel, slide=SLIDE
+            out.v_cmd, (x0, x1), a.fence, others, sf.min_separation, sf.max_accel, slide=SLIDE
         )
         for action in guarded.actions - self.guarding:
             # an episode's first step, at most one line per rule per GUARD_LOG_S
@@ -620,10 +630,11 @@ class _Loop:
             # graph, so a fleet that had to dodge can end up drifting slowly.
             self.controller.v_cmd = guarded.v.copy()
         omega = max(-MAX_OMEGA, min(MAX_OMEGA, -K_HEADING * self.heading))
-        wheels = limit_wheel_speeds(
-            world_to_wheels(guarded.v, self.heading, omega, self.geometry), self.wheel_limit
+        gv = guarded.v
+        w0, w1, w2 = world_to_wheels_xy(
+            float(gv[0]), float(gv[1]), self.heading, omega, self.geometry
         )
-        self.send(*(float(w) for w in wheels))
+        self.send(*limit_wheel_speeds3(w0, w1, w2, self.wheel_limit))
 
     def fleet_reason(self, now: float, seen: dict[str, _Seen]) -> str:
         """``start_together``: why this ready robot may not move yet, or "" (and it is

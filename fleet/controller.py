@@ -66,6 +66,17 @@ SelfDelay = Literal["matched", "none"]
 Interpolation = Literal["hermite", "linear"]
 
 
+def _pair(value: npt.ArrayLike, what: str) -> tuple[float, float]:
+    """Two finite floats: a tuple of two floats as it is, anything else as :func:`_vec2`
+    checks it."""
+    if isinstance(value, tuple) and len(value) == 2:
+        a, b = value
+        if type(a) is float and type(b) is float and math.isfinite(a) and math.isfinite(b):
+            return a, b
+    arr = _vec2(value, what)
+    return float(arr[0]), float(arr[1])
+
+
 def _vec2(value: npt.ArrayLike, what: str) -> FloatArray:
     arr = np.array(value, dtype=np.float64).reshape(-1)
     if arr.shape != (2,) or not np.all(np.isfinite(arr)):
@@ -80,17 +91,37 @@ class TimedState:
     t: float
     x: FloatArray
     v: FloatArray
+    # (x0, x1, v0, v1) as plain floats: what the law reads
+    xy: tuple[float, float, float, float] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.t):
             raise ValueError(f"TimedState.t must be finite, got {self.t!r}")
+        x = _vec2(self.x, "TimedState.x")
+        v = _vec2(self.v, "TimedState.v")
         object.__setattr__(self, "t", float(self.t))
-        object.__setattr__(self, "x", _vec2(self.x, "TimedState.x"))
-        object.__setattr__(self, "v", _vec2(self.v, "TimedState.v"))
+        object.__setattr__(self, "x", x)
+        object.__setattr__(self, "v", v)
+        object.__setattr__(self, "xy", (float(x[0]), float(x[1]), float(v[0]), float(v[1])))
+
+    @classmethod
+    def of_floats(cls, t: float, x0: float, x1: float, v0: float, v1: float) -> TimedState:
+        """A TimedState from plain floats the caller has already checked to be finite
+        (a decoded State: fleet.messages rejects non-finite numbers), without the checks
+        and conversions of the constructor."""
+        self = object.__new__(cls)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "x", np.array((x0, x1)))
+        object.__setattr__(self, "v", np.array((v0, v1)))
+        object.__setattr__(self, "xy", (x0, x1, v0, v1))
+        return self
 
 
 class StateHistory:
-    """Ring buffer of the robot's own timestamped states, read at arbitrary times."""
+    """Ring buffer of the robot's own timestamped states, read at arbitrary times.
+
+    Kept in plain Python floats: the agent pushes once and reads once per neighbour per
+    control step, where numpy's per-call overhead on 2-vectors was most of the cost."""
 
     def __init__(self, capacity: int, interpolation: Interpolation = "hermite") -> None:
         if capacity < 2:
@@ -99,9 +130,8 @@ class StateHistory:
             raise ValueError(f"interpolation must be 'hermite' or 'linear', got {interpolation!r}")
         self.capacity = int(capacity)
         self.interpolation: Interpolation = interpolation
-        self._t = np.empty(capacity)
-        self._x = np.empty((capacity, 2))
-        self._v = np.empty((capacity, 2))
+        self._t = [0.0] * capacity
+        self._s: list[tuple[float, float, float, float]] = [(0.0, 0.0, 0.0, 0.0)] * capacity
         self._count = 0
         self._head = 0  # slot of the next write
 
@@ -110,53 +140,69 @@ class StateHistory:
 
     def push(self, t: float, x: npt.ArrayLike, v: npt.ArrayLike) -> None:
         """Append a state; times must increase (an equal time replaces the newest)."""
+        xa, va = np.asarray(x, dtype=np.float64), np.asarray(v, dtype=np.float64)
+        self.push_xy(float(t), float(xa[0]), float(xa[1]), float(va[0]), float(va[1]))
+
+    def push_xy(self, t: float, x0: float, x1: float, v0: float, v1: float) -> None:
+        """:meth:`push` with plain floats."""
         if self._count:
             newest = (self._head - 1) % self.capacity
             if t < self._t[newest]:
                 raise ValueError(f"history time went backwards: {t} < {self._t[newest]}")
             if t == self._t[newest]:
-                self._x[newest], self._v[newest] = x, v
+                self._s[newest] = (x0, x1, v0, v1)
                 return
         self._t[self._head] = t
-        self._x[self._head] = x
-        self._v[self._head] = v
+        self._s[self._head] = (x0, x1, v0, v1)
         self._head = (self._head + 1) % self.capacity
         self._count = min(self._count + 1, self.capacity)
 
     def at(self, t: float) -> tuple[FloatArray, FloatArray, bool]:
         """``(x, v, clamped)`` at time ``t``; ``clamped``: t was before the oldest sample."""
+        x0, x1, v0, v1, clamped = self.at_xy(float(t))
+        return np.array((x0, x1)), np.array((v0, v1)), clamped
+
+    def at_xy(self, t: float) -> tuple[float, float, float, float, bool]:
+        """:meth:`at` as plain floats: ``(x0, x1, v0, v1, clamped)``."""
         if self._count == 0:
             raise ValueError("the state history is empty")
         cap = self.capacity
+        times = self._t
         k = (self._head - 1) % cap
-        if t >= self._t[k]:
+        if t >= times[k]:
             # a neighbour's clock slightly ahead of ours: constant-velocity extrapolation
-            dt = t - self._t[k]
-            return self._x[k] + dt * self._v[k], self._v[k].copy(), False
+            dt = t - times[k]
+            x0, x1, v0, v1 = self._s[k]
+            return x0 + dt * v0, x1 + dt * v1, v0, v1, False
         # walk back from the newest: neighbours' timestamps lag by a few periods only
         for _ in range(self._count - 1):
             j = (k - 1) % cap
-            if self._t[j] <= t:
+            if times[j] <= t:
                 return (*self._between(j, k, t), False)
             k = j
-        return self._x[k].copy(), self._v[k].copy(), True
+        return (*self._s[k], True)
 
-    def _between(self, a: int, b: int, t: float) -> tuple[FloatArray, FloatArray]:
+    def _between(self, a: int, b: int, t: float) -> tuple[float, float, float, float]:
         t0, t1 = self._t[a], self._t[b]
         h = t1 - t0
         s = (t - t0) / h
-        x0, x1, v0, v1 = self._x[a], self._x[b], self._v[a], self._v[b]
-        v = (1.0 - s) * v0 + s * v1
+        xa0, xa1, va0, va1 = self._s[a]
+        xb0, xb1, vb0, vb1 = self._s[b]
+        v0 = (1.0 - s) * va0 + s * vb0
+        v1 = (1.0 - s) * va1 + s * vb1
         if self.interpolation == "linear":
-            return (1.0 - s) * x0 + s * x1, v
+            return (1.0 - s) * xa0 + s * xb0, (1.0 - s) * xa1 + s * xb1, v0, v1
         s2, s3 = s * s, s * s * s
-        x = (
-            (2 * s3 - 3 * s2 + 1) * x0
-            + (s3 - 2 * s2 + s) * h * v0
-            + (-2 * s3 + 3 * s2) * x1
-            + (s3 - s2) * h * v1
+        c0 = 2 * s3 - 3 * s2 + 1
+        c1 = (s3 - 2 * s2 + s) * h
+        c2 = -2 * s3 + 3 * s2
+        c3 = (s3 - s2) * h
+        return (
+            c0 * xa0 + c1 * va0 + c2 * xb0 + c3 * vb0,
+            c0 * xa1 + c1 * va1 + c2 * xb1 + c3 * vb1,
+            v0,
+            v1,
         )
-        return x, v
 
 
 @dataclass(frozen=True)
@@ -231,6 +277,16 @@ def _limit_norm(vec: FloatArray, limit: float | None) -> FloatArray:
     return vec * (limit / norm) if norm > limit else vec
 
 
+def _limit_norm_xy(a: float, b: float, limit: float | None) -> tuple[float, float]:
+    if limit is None:
+        return a, b
+    norm = math.hypot(a, b)
+    if norm > limit:
+        scale = limit / norm
+        return a * scale, b * scale
+    return a, b
+
+
 class ConsensusController:
     """Robot i's consensus controller; call :meth:`step` once per control period."""
 
@@ -240,6 +296,12 @@ class ConsensusController:
         capacity = max(2, math.ceil(params.history_s / params.period_s) + 2)
         self.history = StateHistory(capacity, params.interpolation)
         self.v_cmd: FloatArray | None = None
+        # per link: (id, weight, F_i - F_j) in plain floats
+        off = params.offset
+        self._terms = [
+            (j, link.weight, float(off[0] - link.offset[0]), float(off[1] - link.offset[1]))
+            for j, link in self.links.items()
+        ]
 
     def reset(self, v: npt.ArrayLike | None = None) -> None:
         """Re-seed the velocity command (None: from the next step's estimate)."""
@@ -249,23 +311,41 @@ class ConsensusController:
         self, now: float, x: FloatArray, v: FloatArray, neighbours: Mapping[str, TimedState]
     ) -> tuple[FloatArray, tuple[str, ...], tuple[str, ...]]:
         """The law's ``u`` from the current history and neighbours (no state change)."""
+        x0, x1 = _pair(x, "own position")
+        v0, v1 = _pair(v, "own velocity")
+        u0, u1, used, clamped = self._law_xy(now, x0, x1, v0, v1, neighbours)
+        return np.array((u0, u1)), used, clamped
+
+    def _law_xy(
+        self,
+        now: float,
+        x0: float,
+        x1: float,
+        v0: float,
+        v1: float,
+        neighbours: Mapping[str, TimedState],
+    ) -> tuple[float, float, tuple[str, ...], tuple[str, ...]]:
         p = self.params
-        acc = np.zeros(2)
+        k1, k2, max_age = p.k1, p.k2, p.max_age_s
+        matched = p.self_delay == "matched"
+        acc0 = acc1 = 0.0
         used: list[str] = []
         clamped: list[str] = []
-        for j, link in self.links.items():
+        for j, weight, df0, df1 in self._terms:
             s = neighbours.get(j)
-            if s is None or (p.max_age_s is not None and now - s.t > p.max_age_s):
+            if s is None or (max_age is not None and now - s.t > max_age):
                 continue
-            if p.self_delay == "matched":
-                xi, vi, was_clamped = self.history.at(s.t)
+            if matched:
+                xi0, xi1, vi0, vi1, was_clamped = self.history.at_xy(s.t)
                 if was_clamped:
                     clamped.append(j)
             else:
-                xi, vi = x, v
-            acc += link.weight * (p.k1 * (xi - s.x - (p.offset - link.offset)) + p.k2 * (vi - s.v))
+                xi0, xi1, vi0, vi1 = x0, x1, v0, v1
+            sx0, sx1, sv0, sv1 = s.xy
+            acc0 += weight * (k1 * (xi0 - sx0 - df0) + k2 * (vi0 - sv0))
+            acc1 += weight * (k1 * (xi1 - sx1 - df1) + k2 * (vi1 - sv1))
             used.append(j)
-        return -p.zeta * acc, tuple(used), tuple(clamped)
+        return -p.zeta * acc0, -p.zeta * acc1, tuple(used), tuple(clamped)
 
     def step(
         self,
@@ -278,17 +358,27 @@ class ConsensusController:
 
         ``neighbours`` maps ids to their latest :class:`TimedState` on this robot's
         clock; ids without a link are ignored, linked ids missing here are skipped.
+        ``x`` and ``v`` are best given as pairs of floats (the agent's path: no arrays).
         """
+        x0, x1 = _pair(x, "own position")
+        v0, v1 = _pair(v, "own velocity")
         p = self.params
-        xa, va = _vec2(x, "own position"), _vec2(v, "own velocity")
-        self.history.push(now, xa, va)
-        u_law, used, clamped = self.law(now, xa, va, neighbours)
-        u = _limit_norm(u_law, p.max_accel)
-        v_old = va.copy() if self.v_cmd is None else self.v_cmd
-        v_new = _limit_norm(v_old + u * p.period_s, p.max_speed)
+        self.history.push_xy(now, x0, x1, v0, v1)
+        ul0, ul1, used, clamped = self._law_xy(now, x0, x1, v0, v1, neighbours)
+        u0, u1 = _limit_norm_xy(ul0, ul1, p.max_accel)
+        if self.v_cmd is None:
+            o0, o1 = v0, v1
+        else:
+            o0, o1 = float(self.v_cmd[0]), float(self.v_cmd[1])
+        n0, n1 = _limit_norm_xy(o0 + u0 * p.period_s, o1 + u1 * p.period_s, p.max_speed)
         # report what was commanded, so a log replays to the same velocity
-        u_eff = (v_new - v_old) / p.period_s
+        v_new = np.array((n0, n1))
         self.v_cmd = v_new
         return StepOutput(
-            t=now, u=u_eff, v_cmd=v_new.copy(), u_law=u_law, used=used, clamped=clamped
+            t=now,
+            u=np.array(((n0 - o0) / p.period_s, (n1 - o1) / p.period_s)),
+            v_cmd=v_new.copy(),
+            u_law=np.array((ul0, ul1)),
+            used=used,
+            clamped=clamped,
         )

@@ -79,14 +79,68 @@ class Estimate:
     var_v: FloatArray
 
 
+# One axis's filter: [p, w, P00, P01, P10, P11] (plain floats: the agent runs a predict and
+# an update per control step, and numpy's per-call overhead on 2x2 matrices was about ten
+# times the arithmetic; the equations are the module doc's, term by term).
+_Axis = list[float]
+
+
+def _pair(value: npt.ArrayLike, what: str) -> tuple[float, float]:
+    """Two floats from a 2-sequence or anything numpy reshapes to (2,)."""
+    if isinstance(value, tuple | list) and len(value) == 2:
+        return float(value[0]), float(value[1])
+    arr = np.asarray(value, dtype=np.float64).reshape(2)
+    return float(arr[0]), float(arr[1])
+
+
+def _predict_axis(a: _Axis, dt: float, acc: float, q: float) -> None:
+    p, w, P00, P01, P10, P11 = a
+    a[0] = p + (w * dt + 0.5 * acc * dt * dt)
+    a[1] = w + acc * dt
+    # P <- F P F^T + Q, F = [[1, dt], [0, 1]]
+    A00 = P00 + dt * P10
+    A01 = P01 + dt * P11
+    a[2] = (A00 + A01 * dt) + q * (dt**3 / 3.0)
+    a[3] = A01 + q * (dt**2 / 2.0)
+    a[4] = (P10 + P11 * dt) + q * (dt**2 / 2.0)
+    a[5] = P11 + q * dt
+
+
+def _update_axis(a: _Axis, comp: int, z: float, r: float) -> None:
+    p, w, P00, P01, P10, P11 = a
+    # column comp of P, S = H P H^T + r, K = P H^T / S
+    if comp == 0:
+        S = P00 + r
+        K0, K1 = P00 / S, P10 / S
+        innov = z - p
+    else:
+        S = P11 + r
+        K0, K1 = P01 / S, P11 / S
+        innov = z - w
+    a[0] = p + K0 * innov
+    a[1] = w + K1 * innov
+    # Joseph form: P <- (I - K H) P (I - K H)^T + r K K^T
+    if comp == 0:
+        I00, I01, I10, I11 = 1.0 - K0, 0.0, -K1, 1.0
+    else:
+        I00, I01, I10, I11 = 1.0, -K0, 0.0, 1.0 - K1
+    M00 = I00 * P00 + I01 * P10
+    M01 = I00 * P01 + I01 * P11
+    M10 = I10 * P00 + I11 * P10
+    M11 = I10 * P01 + I11 * P11
+    a[2] = (M00 * I00 + M01 * I01) + r * (K0 * K0)
+    a[3] = (M00 * I10 + M01 * I11) + r * (K0 * K1)
+    a[4] = (M10 * I00 + M11 * I01) + r * (K1 * K0)
+    a[5] = (M10 * I10 + M11 * I11) + r * (K1 * K1)
+
+
 class PlanarEstimator:
     """Two per-axis constant-velocity Kalman filters sharing timestamps and the UWB gate."""
 
     def __init__(self, params: EstimatorParams | None = None) -> None:
         self.params = params or EstimatorParams()
         self.t: float | None = None
-        self._s = np.zeros((2, 2))  # axis, (p, w)
-        self._P = np.zeros((2, 2, 2))  # axis, 2x2
+        self._ax: tuple[_Axis, _Axis] = ([0.0] * 6, [0.0] * 6)  # x, y: p, w, P (row-major)
         self.rejected = 0  # UWB fixes gated out in total
         self._reject_run = 0
 
@@ -100,10 +154,11 @@ class PlanarEstimator:
         """Start at position ``x`` (variance ``sigma_uwb^2`` unless given) and velocity v."""
         p = self.params
         self.t = float(t)
-        self._s[:, 0] = np.asarray(x, dtype=np.float64)
-        self._s[:, 1] = np.asarray(v, dtype=np.float64)
+        px, py = _pair(x, "position")
+        wx, wy = _pair(v, "velocity")
         vx = p.sigma_uwb**2 if var_x < 0 else var_x
-        self._P[:] = np.diag([vx, p.init_sigma_v**2])
+        vv = p.init_sigma_v**2
+        self._ax = ([px, wx, vx, 0.0, 0.0, vv], [py, wy, vx, 0.0, 0.0, vv])
         self._reject_run = 0
 
     def predict(self, t: float, u: npt.ArrayLike | None = None) -> None:
@@ -113,44 +168,36 @@ class PlanarEstimator:
         dt = float(t) - self.t
         if dt <= 0:
             return
-        acc = np.zeros(2) if u is None else np.asarray(u, dtype=np.float64).reshape(2)
-        self._s[:, 0] += self._s[:, 1] * dt + 0.5 * acc * dt * dt
-        self._s[:, 1] += acc * dt
-        F = np.array([[1.0, dt], [0.0, 1.0]])
+        ux, uy = (0.0, 0.0) if u is None else _pair(u, "acceleration")
         q = self.params.accel_psd
-        Q = q * np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
-        self._P = F @ self._P @ F.T + Q  # broadcasts over the axis dimension
+        _predict_axis(self._ax[0], dt, ux, q)
+        _predict_axis(self._ax[1], dt, uy, q)
         self.t = float(t)
 
-    def _align(self, t: float, z: FloatArray, comp: int) -> tuple[FloatArray, FloatArray] | None:
+    def _align(
+        self, t: float, z: tuple[float, float], comp: int
+    ) -> tuple[tuple[float, float], tuple[float, float]] | None:
         """Bring a measurement of component ``comp`` to the filter's time: (z, extra var)."""
         assert self.t is not None
         if t > self.t:
             self.predict(t)
-            return z, np.zeros(2)
+            return z, (0.0, 0.0)
         lag = self.t - t
         if lag > self.params.max_lag_s:
             return None
         if comp == 0:
             # a late fix: shift it forward along the estimated velocity
-            return z + self._s[:, 1] * lag, self._P[:, 1, 1] * lag * lag
-        return z, np.zeros(2)  # velocity: constant over a short lag by the model
-
-    def _update(self, comp: int, z: FloatArray, r: FloatArray) -> None:
-        for a in range(2):
-            P = self._P[a]
-            H = np.zeros(2)
-            H[comp] = 1.0
-            S = float(P[comp, comp] + r[a])
-            K = P[:, comp] / S
-            self._s[a] += K * (z[a] - self._s[a, comp])
-            IKH = np.eye(2) - np.outer(K, H)
-            self._P[a] = IKH @ P @ IKH.T + r[a] * np.outer(K, K)
+            ax, ay = self._ax
+            return (
+                (z[0] + ax[1] * lag, z[1] + ay[1] * lag),
+                (ax[5] * lag * lag, ay[5] * lag * lag),
+            )
+        return z, (0.0, 0.0)  # velocity: constant over a short lag by the model
 
     def update_uwb(self, t: float, pos: npt.ArrayLike, sigma: float | None = None) -> bool:
         """Fuse a UWB fix; returns False if it was gated out (or too late). Initialises."""
-        z = np.asarray(pos, dtype=np.float64).reshape(2)
-        if not np.all(np.isfinite(z)):
+        z = _pair(pos, "position")
+        if not (math.isfinite(z[0]) and math.isfinite(z[1])):
             return False
         sig = self.params.sigma_uwb if sigma is None else float(sigma)
         if self.t is None:
@@ -160,53 +207,65 @@ class PlanarEstimator:
         if aligned is None:
             return False
         z, extra = aligned
-        r = sig * sig + extra
-        S = self._P[:, 0, 0] + r
-        d2 = float(np.sum((z - self._s[:, 0]) ** 2 / S))
+        ax, ay = self._ax
+        rx, ry = sig * sig + extra[0], sig * sig + extra[1]
+        d2 = (z[0] - ax[0]) ** 2 / (ax[2] + rx) + (z[1] - ay[0]) ** 2 / (ay[2] + ry)
         if d2 > self.params.gate_chi2:
             self.rejected += 1
             self._reject_run += 1
             if self._reject_run < self.params.max_rejects:
                 return False
             # persistent disagreement: the estimate is what is wrong, start over from the fix
-            self.initialize(self.t, z, self._s[:, 1].copy(), var_x=sig * sig)
+            self.initialize(self.t, z, (ax[1], ay[1]), var_x=sig * sig)
             return True
         self._reject_run = 0
-        self._update(0, z, r)
+        _update_axis(ax, 0, z[0], rx)
+        _update_axis(ay, 0, z[1], ry)
         return True
 
     def update_velocity(self, t: float, vel: npt.ArrayLike, sigma: float | None = None) -> bool:
         """Fuse a world-frame velocity from the wheel encoders; False if dropped."""
         if self.t is None:
             return False  # no position yet: the first UWB fix starts the filter
-        z = np.asarray(vel, dtype=np.float64).reshape(2)
-        if not np.all(np.isfinite(z)):
+        z = _pair(vel, "velocity")
+        if not (math.isfinite(z[0]) and math.isfinite(z[1])):
             return False
         sig = self.params.sigma_encoder if sigma is None else float(sigma)
         aligned = self._align(float(t), z, 1)
         if aligned is None:
             return False
         z, extra = aligned
-        self._update(1, z, sig * sig + extra)
+        r = sig * sig
+        _update_axis(self._ax[0], 1, z[0], r + extra[0])
+        _update_axis(self._ax[1], 1, z[1], r + extra[1])
         return True
+
+    def _predicted(self, t: float | None) -> tuple[float, _Axis, _Axis]:
+        if self.t is None:
+            raise RuntimeError("no estimate before the first UWB fix")
+        ax, ay, t0 = self._ax[0], self._ax[1], self.t
+        if t is not None and t > t0:
+            dt = t - t0
+            ax, ay = list(ax), list(ay)
+            q = self.params.accel_psd
+            _predict_axis(ax, dt, 0.0, q)
+            _predict_axis(ay, dt, 0.0, q)
+            t0 = t
+        return t0, ax, ay
 
     def estimate(self, t: float | None = None) -> Estimate:
         """The estimate, predicted to ``t`` without changing the filter (None: its time)."""
-        if self.t is None:
-            raise RuntimeError("no estimate before the first UWB fix")
-        s, P, t0 = self._s, self._P, self.t
-        if t is not None and t > t0:
-            dt = t - t0
-            F = np.array([[1.0, dt], [0.0, 1.0]])
-            q = self.params.accel_psd
-            Q = q * np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
-            s = s @ F.T
-            P = F @ P @ F.T + Q
-            t0 = t
+        t0, ax, ay = self._predicted(t)
         return Estimate(
             t=t0,
-            x=s[:, 0].copy(),
-            v=s[:, 1].copy(),
-            var_x=P[:, 0, 0].copy(),
-            var_v=P[:, 1, 1].copy(),
+            x=np.array([ax[0], ay[0]]),
+            v=np.array([ax[1], ay[1]]),
+            var_x=np.array([ax[2], ay[2]]),
+            var_v=np.array([ax[5], ay[5]]),
         )
+
+    def estimate_xy(self, t: float | None = None) -> tuple[float, float, float, float]:
+        """:meth:`estimate`'s position and velocity as plain floats ``(x, y, vx, vy)``
+        (the control loop's path: no arrays)."""
+        _, ax, ay = self._predicted(t)
+        return ax[0], ay[0], ax[1], ay[1]

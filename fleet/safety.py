@@ -21,7 +21,7 @@ can end up to twice as close to the limit as one would, which the margin in
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,10 +78,10 @@ def _brake_speed(distance: float, brake: float) -> float:
 
 
 def guard_velocity(
-    v: FloatArray,
-    pos: FloatArray,
+    v: FloatArray | Sequence[float],
+    pos: FloatArray | Sequence[float],
     fence: Fence | None,
-    others: Iterable[FloatArray],
+    others: Iterable[FloatArray | Sequence[float]],
     min_separation: float,
     brake_accel: float,
     slide: float = 0.0,
@@ -93,11 +93,20 @@ def guard_velocity(
     separation rule takes away is given back this many times over, turned 90 degrees
     clockwise from the direction to the other robot (a "keep right" rule: two robots
     that would stop nose to nose instead turn around each other and pass).
+
+    Vectors may be arrays or plain pairs of floats; the work is done in plain floats
+    (the agent calls this every control step with every robot it knows of, where
+    numpy's per-call overhead on 2-vectors was most of the cost).
     """
-    out = np.array(v, dtype=float)
+    o0, o1 = float(v[0]), float(v[1])
+    p0, p1 = float(pos[0]), float(pos[1])
+    # (r, d) per other robot: r = pos - other, d = |r|
+    rel = []
+    for other in others:
+        r0, r1 = p0 - float(other[0]), p1 - float(other[1])
+        rel.append((r0, r1, math.hypot(r0, r1)))
+    nearest = min((d for _, _, d in rel), default=math.inf)
     actions: set[str] = set()
-    others = [np.asarray(o, dtype=float) for o in others]
-    nearest = min((float(math.hypot(*(pos - o))) for o in others), default=math.inf)
     # Each rule is a half-plane (or a box) of allowed velocities, and zero is in all of
     # them, so cycling through projections onto them converges; after a bounded number
     # of passes whatever still breaks a rule is replaced by zero, the always-safe answer.
@@ -105,39 +114,45 @@ def guard_velocity(
     for _ in range(_PASSES):
         changed = False
         if min_separation > 0.0:
-            for other in others:
-                r = pos - other
-                d = float(math.hypot(r[0], r[1]))
+            for r0, r1, d in rel:
                 if d < _EPS:
                     # On top of each other: no direction to brake along, so stop.
-                    if float(np.hypot(out[0], out[1])) > 0.0:
-                        out[:] = 0.0
+                    if math.hypot(o0, o1) > 0.0:
+                        o0 = o1 = 0.0
                         actions.add(SEPARATION)
                         changed = True
                     continue
-                away = r / d
-                closing = -float(out @ away)
+                a0, a1 = r0 / d, r1 / d  # away from the other robot
+                closing = -(o0 * a0 + o1 * a1)
                 allowed = _brake_speed(d - min_separation, brake_accel)
                 if closing > allowed + _EPS:
                     removed = closing - allowed
-                    out += removed * away
+                    o0 += removed * a0
+                    o1 += removed * a1
                     if slide > 0.0 and not slid:
                         # toward the other robot is -away; its right is (-away_y, away_x)
-                        out += slide * removed * np.array([-away[1], away[0]])
+                        k = slide * removed
+                        o0 += k * -a1
+                        o1 += k * a0
                         slid = True  # once per call: later passes only enforce the caps
                     actions.add(SEPARATION)
                     changed = True
         if fence is not None:
             for axis in (0, 1):
-                down = _brake_speed(pos[axis] - fence.lo[axis], brake_accel)
-                up = _brake_speed(fence.hi[axis] - pos[axis], brake_accel)
-                clipped = min(max(out[axis], -down), up)
-                if abs(clipped - out[axis]) > _EPS:
-                    out[axis] = clipped
+                p = p0 if axis == 0 else p1
+                o = o0 if axis == 0 else o1
+                down = _brake_speed(p - fence.lo[axis], brake_accel)
+                up = _brake_speed(fence.hi[axis] - p, brake_accel)
+                clipped = min(max(o, -down), up)
+                if abs(clipped - o) > _EPS:
+                    if axis == 0:
+                        o0 = clipped
+                    else:
+                        o1 = clipped
                     actions.add(FENCE)
                     changed = True
         if not changed:
             break
     else:
-        out[:] = 0.0
-    return Guarded(out, frozenset(actions), nearest)
+        o0 = o1 = 0.0
+    return Guarded(np.array((o0, o1)), frozenset(actions), nearest)
