@@ -371,7 +371,7 @@ class MotorBoard:
                     pending.seq = seq
                     self._pending = pending
             try:
-                port.write(data)
+                _write(port, data)
             except PORT_ERRORS as exc:
                 self._wake_reader()
                 raise DeviceError(
@@ -623,6 +623,24 @@ class MotorBoard:
             # While reconnecting sending fails; the reader brings the port back.
             with contextlib.suppress(DeviceError):
                 self.send(Heartbeat())
+
+
+def _write(port: Any, data: bytes) -> None:
+    """``port.write(data)``, straight to the file descriptor when the port has one: a
+    frame is a few dozen bytes and the device takes them at once, while pyserial's
+    write() adds a select() and its timeout bookkeeping to every call (the control loop
+    sends a SETPOINT every period). A full output buffer falls back to pyserial, which
+    waits for room up to its write timeout."""
+    fd = getattr(port, "fd", None)
+    if isinstance(fd, int):
+        try:
+            n = os.write(fd, data)
+        except BlockingIOError:
+            n = 0
+        if n == len(data):
+            return
+        data = data[n:]
+    port.write(data)
 
 
 def _type_name(msg_type: int) -> str:

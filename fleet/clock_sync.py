@@ -93,6 +93,9 @@ class ClockSync:
         self.timeout_s = timeout_s
         self._lock = threading.Lock()
         self._filters = {p: OffsetFilter() for p in self.peers}
+        # each peer's current offset, replaced (never mutated) after every exchange: the
+        # agent reads it for every State it receives, without taking the lock
+        self._offsets: dict[str, int] = {}
         self.failures = dict.fromkeys(self.peers, 0)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -119,8 +122,7 @@ class ClockSync:
             return None if f is None else f.estimate()
 
     def offset_ns(self, peer: str) -> int | None:
-        est = self.estimate(peer)
-        return None if est is None else est.offset_ns
+        return self._offsets.get(peer)
 
     def poll_once(self) -> None:
         """One ping to every peer, one after the other (for tests and tools)."""
@@ -139,7 +141,11 @@ class ClockSync:
             if got is None:
                 self.failures[peer] += 1
             else:
-                self._filters[peer].add(*got)
+                f = self._filters[peer]
+                f.add(*got)
+                est = f.estimate()
+                assert est is not None
+                self._offsets = {**self._offsets, peer: est.offset_ns}
 
     def _run(self, peer: str) -> None:
         while not self._stop.is_set():
