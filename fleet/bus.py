@@ -405,10 +405,18 @@ class Bus:
         clock minus ours), or ``None`` without a valid reply within ``timeout_s``.
 
         Blocks the caller; t4 is taken on the Zenoh thread that delivers the reply.
+
+        The query leaves during ``session.get()``, which takes 0.1-0.5 ms here, most of it
+        before the query is on the wire (measured on one host: t1 -> t2 0.45 ms, reply leg
+        0.25 ms): taking t1 before the call biased every offset by about +0.1 ms. So the
+        offset uses the middle of the call, ``(t1 + t1b) / 2`` with t1b taken when get()
+        returns, unless the reply came back before that (then t1, as before). The delay,
+        by which the clock filter ranks exchanges, is still the whole round trip from t1.
+        The query carries t1 on the wire, as DESIGN.md says.
         """
         session = self._open_session()
         done = threading.Event()
-        result: list[tuple[float, float]] = []
+        got: list[tuple[PingReply, int]] = []
         t1 = self.clock()
 
         def on_reply(reply: zenoh.Reply) -> None:
@@ -423,7 +431,7 @@ class Bus:
                 return
             if answer.t1_ns != t1:
                 return
-            result.append(ping_delay_offset_ns(answer, t4))
+            got.append((answer, t4))
             done.set()
 
         session.get(
@@ -432,8 +440,16 @@ class Bus:
             payload=encode_ping_query(PingQuery(t1)),
             timeout=timeout_s,
         )
+        t1b = self.clock()
         done.wait(timeout_s)
-        return result[0] if result else None
+        if not got:
+            return None
+        answer, t4 = got[0]
+        delay_ns, offset_ns = ping_delay_offset_ns(answer, t4)
+        if t1b < t4:
+            mid = PingReply((t1 + t1b) // 2, answer.t2_ns, answer.t3_ns)
+            offset_ns = ping_delay_offset_ns(mid, t4)[1]
+        return delay_ns, offset_ns
 
     # -- liveliness ----------------------------------------------------------------------
 
