@@ -283,12 +283,71 @@ def _path(loc: tuple[int | str, ...]) -> str:
     )
 
 
+def _count_ok(value: object) -> bool:
+    return type(value) is int and 0 <= value <= _INT64_MAX
+
+
+def _real(value: object) -> float | None:
+    """A finite float from a float or an int (not a bool), else None."""
+    if type(value) is float:
+        return value if math.isfinite(value) else None
+    if type(value) is int:
+        return float(value)
+    return None
+
+
+def _state_fast(obj: dict[str, object]) -> State | None:
+    """The State of a map that plainly passes :class:`_StateWire` (exact types, in range,
+    finite), built without pydantic; None for anything else, which pydantic then judges
+    and names. It accepts a subset of what the model accepts, with the same values.
+
+    Why: a receiver decodes every in-neighbour's State and every pose on a Zenoh thread
+    that has just woken up, where the decode measured 36 us (p50) against 4 us in a warm
+    loop; pydantic-core's validation is most of the code that runs."""
+    rid = obj.get("id")
+    pos = obj.get("pos")
+    vel = obj.get("vel")
+    seq = obj.get("seq")
+    t_ns = obj.get("t_ns")
+    ready = obj.get("ready", True)
+    go_ns = obj.get("go_ns", 0)
+    if not (
+        type(rid) is str
+        and _ID_RE.fullmatch(rid) is not None
+        and _count_ok(seq)
+        and _count_ok(t_ns)
+        and _count_ok(go_ns)
+        and type(ready) is bool
+        and type(pos) is tuple
+        and len(pos) == 2
+        and type(vel) is tuple
+        and len(vel) == 2
+    ):
+        return None
+    x, y, vx, vy = _real(pos[0]), _real(pos[1]), _real(vel[0]), _real(vel[1])
+    if x is None or y is None or vx is None or vy is None:
+        return None
+    assert isinstance(seq, int) and isinstance(t_ns, int) and isinstance(go_ns, int)
+    return State(rid, seq, t_ns, (x, y), (vx, vy), ready=ready, go_ns=go_ns)
+
+
 def decode_state(data: bytes | bytearray | memoryview, known_ids: Set[str] | None = None) -> State:
     """Check and unpack a State; any problem raises one :class:`WireError`.
 
     ``known_ids``: the fleet's robot ids; a State from any other id raises
     ``unknown_robot``. ``None`` accepts every well-formed id (for recorders).
     """
+    if len(data) <= MAX_MESSAGE_BYTES:
+        try:
+            obj = msgpack.unpackb(data, raw=False, use_list=False)
+        except Exception:
+            obj = None  # _decode below says why
+        if type(obj) is dict:
+            fast = _state_fast(obj)
+            if fast is not None:
+                if known_ids is not None and fast.id not in known_ids:
+                    raise WireError("state", Reason.UNKNOWN_ROBOT, "id", repr(fast.id))
+                return fast
     m = _decode(data, _StateWire, "state")
     if known_ids is not None and m.id not in known_ids:
         raise WireError("state", Reason.UNKNOWN_ROBOT, "id", repr(m.id))

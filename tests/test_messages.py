@@ -383,3 +383,64 @@ def test_keys() -> None:
     with pytest.raises(WireError) as info:
         state_key(p, "R1")
     assert info.value.reason is Reason.BAD_ID
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.dictionaries(
+        st.sampled_from(["id", "seq", "t_ns", "pos", "vel", "ready", "go_ns", "x"]),
+        st.one_of(
+            st.integers(min_value=-(2**63), max_value=2**64 - 1),
+            st.floats(allow_nan=True, allow_infinity=True),
+            st.booleans(),
+            st.text(alphabet="ab1_-Z\n", max_size=34),
+            st.lists(
+                st.one_of(st.floats(), st.integers(-5, 5), st.booleans(), st.text(max_size=2)),
+                max_size=3,
+            ),
+        ),
+    )
+)
+def test_fast_state_decode_agrees_with_the_model(obj: dict[str, Any]) -> None:
+    """decode_state's pydantic-free path accepts nothing the model rejects, and gives
+    the same State for what both accept."""
+    from fleet.messages import _decode, _StateWire
+
+    data = msgpack.packb(obj)
+    try:
+        m = _decode(data, _StateWire, "state")
+    except WireError:
+        m = None
+    try:
+        got: State | None = decode_state(data)
+    except WireError:
+        got = None
+    if m is None:
+        assert got is None
+    else:
+        assert got == State(
+            m.id, m.seq, m.t_ns, (float(m.pos[0]), float(m.pos[1])),
+            (float(m.vel[0]), float(m.vel[1])), ready=m.ready, go_ns=m.go_ns,
+        )
+
+
+_num = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-(2**63), 2**63), st.booleans()
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.fixed_dictionaries(
+        {
+            "id": st.sampled_from(["r1", "a_-9", "R1", "r1\n", "x" * 32, "x" * 33, ""]),
+            "seq": st.one_of(st.integers(-1, 2**63), st.booleans()),
+            "t_ns": st.integers(-1, 2**63),
+            "pos": st.lists(_num, min_size=1, max_size=3),
+            "vel": st.lists(_num, min_size=2, max_size=2),
+        },
+        optional={"ready": st.one_of(st.booleans(), st.integers(0, 1)), "go_ns": _num},
+    )
+)
+def test_fast_state_decode_agrees_on_near_valid_states(obj: dict[str, Any]) -> None:
+    test_fast_state_decode_agrees_with_the_model.hypothesis.inner_test(obj)  # type: ignore[attr-defined]
