@@ -460,6 +460,7 @@ class _Loop:
         worst = max((d.delay for d in agent.cfg.directed_links()), default=0.0)
         self.start_delay_s = 0.3 + len(agent.cfg.robots) * (worst + 2.0 * agent.period_s)
         self.pose_every = max(1, round(agent.cfg.fleet.rate_hz / POSE_RATE_HZ))
+        self.pose_flags: tuple[bool, int] | None = None  # (ready, go_ns) of the last pose
         self.seq = 0
         self.diag_seq = 0
 
@@ -566,10 +567,15 @@ class _Loop:
                 go_ns=0 if self.go_mono is None else self.go_wall_ns(),
             )
             self.bus.publish_state(state)
-            # Until the fleet has started, every State is also a pose: the others wait
-            # for this one's "ready", and a 10 Hz pose would stagger their starts.
-            if not self.armed or self.seq % self.pose_every == 0:
+            # Until the fleet has started, a State whose "ready" or "go_ns" differs from
+            # the last pose's is a pose at once: the others wait for this one's "ready",
+            # and a 10 Hz pose would stagger their starts. (Every State was a pose before
+            # the start: with N agents, N^2 full-rate messages, which kept a 16-agent
+            # 100 Hz fleet on a 2-core machine too busy ever to become ready.)
+            flags = (state.ready, state.go_ns)
+            if self.seq % self.pose_every == 0 or (not self.armed and flags != self.pose_flags):
                 self.bus.publish_state(state, pose=True)
+                self.pose_flags = flags
             a.stats.published += 1
         reason = self.motor_reason(now)
         seen = a._snapshot()

@@ -422,3 +422,38 @@ def test_late_fix_is_moved_forward() -> None:
     assert est.update_uwb(0.1, [0.1, 0.0])
     assert est.estimate().x[0] == pytest.approx(before, abs=1e-6)
     assert not est.update_uwb(-1.0, [0.0, 0.0])  # beyond max_lag_s: dropped
+
+
+def test_plain_float_paths_agree_with_the_array_functions() -> None:
+    """The agent's per-step paths (kinematics *_xy, estimate_xy, step with float pairs)
+    give what the array functions give, to round-off."""
+    rng = np.random.default_rng(11)
+    g = kin.OmniGeometry(0.03, 0.12)
+    for _ in range(200):
+        v, h, om = rng.normal(size=2), float(rng.uniform(-3, 3)), float(rng.normal())
+        np.testing.assert_allclose(
+            kin.world_to_wheels_xy(float(v[0]), float(v[1]), h, om, g),
+            kin.world_to_wheels(v, h, om, g), rtol=0, atol=1e-12,
+        )
+        w = rng.normal(size=3) * 10
+        vw, o = kin.wheels_to_world(w, h, g)
+        np.testing.assert_allclose(
+            kin.wheels_to_world_xy(*map(float, w), h, g), [*vw, o], rtol=0, atol=1e-12
+        )
+        lim = float(rng.uniform(0.1, 20))
+        np.testing.assert_allclose(
+            kin.limit_wheel_speeds3(*map(float, w), lim), kin.limit_wheel_speeds(w, lim),
+            rtol=0, atol=1e-12,
+        )
+    est = PlanarEstimator()
+    est.update_uwb(0.0, [1.0, 2.0])
+    est.update_velocity(0.01, [0.1, -0.2])
+    e = est.estimate(0.03)
+    assert est.estimate_xy(0.03) == (e.x[0], e.x[1], e.v[0], e.v[1])
+    a, b = _controller("matched"), _controller("matched")
+    out_a = a.step(0.04, np.array([1.02, 2.0]), np.array([0.58, 0.0]), NEIGHBOUR)
+    out_b = b.step(0.04, (1.02, 2.0), (0.58, 0.0), NEIGHBOUR)
+    np.testing.assert_array_equal(out_a.v_cmd, out_b.v_cmd)
+    fast = TimedState.of_floats(0.03, 0.5, 2.0, 0.1, 0.0)
+    out_c = _controller("matched").step(0.04, (1.02, 2.0), (0.58, 0.0), {"j": fast})
+    np.testing.assert_array_equal(out_c.v_cmd, out_b.v_cmd)

@@ -294,3 +294,18 @@ def test_slide_turns_the_removed_closing_speed_to_the_right() -> None:
     # slide 0 (the default) only stops
     z = guard_velocity(vec(0.5, 0.0), pos, None, [other], 0.3, 1.0)
     assert z.v == pytest.approx([0.0, 0.0], abs=1e-7)
+
+
+def test_pairs_and_arrays_give_the_same_guard() -> None:
+    rng = np.random.default_rng(5)
+    fence = Fence((0.3, 0.3), (3.7, 4.7))
+    for _ in range(300):
+        pos, v = rng.uniform(0, 4, size=2), rng.normal(size=2) * 0.5
+        others = [pos + rng.normal(size=2) * 0.5 for _ in range(3)]
+        a = guard_velocity(v, pos, fence, others, 0.4, 1.0, slide=1.0)
+        b = guard_velocity(
+            (float(v[0]), float(v[1])), (float(pos[0]), float(pos[1])), fence,
+            [(float(o[0]), float(o[1])) for o in others], 0.4, 1.0, slide=1.0,
+        )
+        np.testing.assert_array_equal(a.v, b.v)
+        assert a.actions == b.actions and a.nearest_m == b.nearest_m
