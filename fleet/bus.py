@@ -98,6 +98,16 @@ DiagCallback = Callable[[str, dict[str, Any]], object]
 AliveCallback = Callable[[str, bool], object]
 
 
+def _direct(fn: Callable[[Any], object]) -> Any:
+    """``fn`` as a Zenoh callback run on the Zenoh thread that received the sample, query
+    or reply (``indirect=False``). By default zenoh-python hands every message to one
+    Python thread per subscriber/queryable/get and wakes it: a thread switch and a GIL
+    hand-off per message, which measured 60-90 us of CPU and 0.05-0.1 ms of latency per
+    State on a 2-core VM. The callbacks here only decode, check and store (DESIGN.md
+    pitfalls), so running them in place is what keeps them short."""
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
 def zenoh_config(
     section: ZenohSection,
     *,
@@ -210,7 +220,9 @@ class Bus:
             self._diag_publisher = session.declare_publisher(diag_key(self.prefix, self.robot_id))
             self._pose_publisher = session.declare_publisher(pose_key(self.prefix, self.robot_id))
             self._declared.append(
-                session.declare_queryable(ping_key(self.prefix, self.robot_id), self._on_ping)
+                session.declare_queryable(
+                    ping_key(self.prefix, self.robot_id), _direct(self._on_ping)
+                )
             )
             self._declared.append(
                 session.liveliness().declare_token(alive_key(self.prefix, self.robot_id))
@@ -327,8 +339,13 @@ class Bus:
             keys = [
                 (state_key if kind == "state" else pose_key)(self.prefix, s) for s in senders
             ]
+        # This session's own publications are skipped below anyway; REMOTE spares the
+        # local delivery (every agent takes every pose, its own included).
+        origin = zenoh.Locality.ANY if include_self else zenoh.Locality.REMOTE
         for key in keys:
-            self._declared.append(session.declare_subscriber(key, on_sample))
+            self._declared.append(
+                session.declare_subscriber(key, _direct(on_sample), allowed_origin=origin)
+            )
 
     def publish_diag(self, payload: bytes) -> None:
         """Publish this robot's diagnostics (an encoded :mod:`fleet.diag` map)."""
@@ -397,12 +414,34 @@ class Bus:
     def ping(self, peer_id: str, timeout_s: float = 1.0) -> tuple[float, float] | None:
         """One PING exchange with ``peer_id``: ``(delay_ns, offset_ns)`` as
         :func:`~fleet.messages.ping_delay_offset_ns` computes them (offset = peer's
-        clock minus ours), or ``None`` without a valid reply within ``timeout_s``."""
-        times = self.ping_times(peer_id, timeout_s)
+        clock minus ours), or ``None`` without a valid reply within ``timeout_s``.
+        Blocks the caller; t4 is taken on the Zenoh thread that delivers the reply.
+
+        The query leaves during ``session.get()``, which takes 0.1-0.5 ms here, most of it
+        before the query is on the wire (measured on one host: t1 -> t2 0.45 ms, reply leg
+        0.25 ms): taking t1 before the call biased every offset by about +0.1 ms. So the
+        offset uses the middle of the call, ``(t1 + t1b) / 2`` with t1b taken when get()
+        returns, unless the reply came back before that (then t1, as before). The delay,
+        by which the clock filter ranks exchanges, is still the whole round trip from t1.
+        The query carries t1 on the wire, as DESIGN.md says.
+        """
+        done = threading.Event()
+        got: list[PingTimes | None] = []
+
+        def finish(times: PingTimes | None) -> None:
+            got.append(times)
+            done.set()
+
+        t1b = self.ping_start(peer_id, timeout_s, b"", finish)
+        done.wait(timeout_s + 1.0)
+        times = got[0] if got else None
         if times is None:
             return None
         t1, t2, t3, t4 = times
-        return ping_delay_offset_ns(PingReply(t1, t2, t3), t4)
+        delay_ns, offset_ns = ping_delay_offset_ns(PingReply(t1, t2, t3), t4)
+        if t1b < t4:
+            offset_ns = ping_delay_offset_ns(PingReply((t1 + t1b) // 2, t2, t3), t4)[1]
+        return delay_ns, offset_ns
 
     def ping_times(
         self, peer_id: str, timeout_s: float = 1.0, pad: bytes = b""
@@ -427,11 +466,13 @@ class Bus:
         timeout_s: float,
         pad: bytes,
         on_done: Callable[[PingTimes | None], object],
-    ) -> None:
-        """Send one PING to ``peer_id`` and return at once; ``on_done`` is called once,
-        on a Zenoh thread: with the timestamps of the first valid reply, or with ``None``
-        when the query ends without one (timeout, no such peer). t4 is taken as the
-        reply is delivered, so pings can be pipelined on a slow link."""
+    ) -> int:
+        """Send one PING to ``peer_id`` and return at once, with our clock when the
+        ``get()`` call returned (t1b, see :meth:`ping`); ``on_done`` is called once, on a
+        Zenoh thread: with the timestamps of the first valid reply, or with ``None`` when
+        the query ends without one (timeout, no such peer). t4 is taken as the reply is
+        delivered, so pings can be pipelined on a slow link. t1 is taken before the
+        call, so the RTT includes the call's own 0.1-0.5 ms (conservative)."""
         session = self._open_session()
         lock = threading.Lock()
         called = [False]
@@ -459,10 +500,11 @@ class Bus:
 
         session.get(
             ping_key(self.prefix, peer_id),
-            zenoh.handlers.Callback(on_reply, lambda: finish(None)),
+            zenoh.handlers.Callback(on_reply, lambda: finish(None), indirect=False),
             payload=encode_ping_query(PingQuery(t1, pad)),
             timeout=timeout_s,
         )
+        return self.clock()
 
     # -- other queryables ----------------------------------------------------------------
 
