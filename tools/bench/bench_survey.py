@@ -177,8 +177,8 @@ def main() -> int:
     ap.add_argument("--settle", type=float, default=5.0)
     ap.add_argument("--quick", action="store_true", help="4 robots, 6 s windows")
     ap.add_argument(
-        "--arming", choices=["strict", "warn", "off"], default="warn",
-        help="[safety] arming of the fleet (default warn, the config's default)",
+        "--arming", choices=["strict", "warn", "off"], default="off",
+        help="[safety] arming of the fleet (default off, the config's default)",
     )
     ap.add_argument("--json", metavar="OUT")
     args = ap.parse_args()
