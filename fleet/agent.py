@@ -617,39 +617,50 @@ class _Loop:
     def step(self) -> None:
         started = time.monotonic()
         self._step()
+        done = time.monotonic()
         with self.a._lock:
-            self.a._processing.add(time.monotonic() - started)
+            self.a._processing.add(done - started)
+        self.publish()
+
+    def publish(self) -> None:
+        """The State, last in the step: the estimate predicted to this instant and
+        stamped with it, so that nothing of the step runs between the stamp and the put
+        (the step's work after an early put delayed Zenoh's send thread on a busy
+        2-core machine, ~0.1-0.15 ms of every State's latency); its "ready" and "go_ns"
+        are this step's."""
+        if not self.estimator.initialized:
+            return
+        a = self.a
+        now = time.monotonic()
+        est = self.estimator.estimate_xy(now)
+        self.seq += 1
+        state = State(
+            a.robot_id,
+            self.seq,
+            round(now * 1e9) + a._wall_minus_mono_ns,
+            (est[0], est[1]),
+            (est[2], est[3]),
+            ready=self.ready,
+            go_ns=0 if self.go_mono is None else self.go_wall_ns(),
+        )
+        self.bus.publish_state(state)
+        # Until the fleet has started, a State whose "ready" or "go_ns" differs from
+        # the last pose's is a pose at once: the others wait for this one's "ready",
+        # and a 10 Hz pose would stagger their starts. (Every State was a pose before
+        # the start: with N agents, N^2 full-rate messages, which kept a 16-agent
+        # 100 Hz fleet on a 2-core machine too busy ever to become ready.)
+        flags = (state.ready, state.go_ns)
+        if self.seq % self.pose_every == 0 or (not self.armed and flags != self.pose_flags):
+            self.bus.publish_state(state, pose=True)
+            self.pose_flags = flags
+        a.stats.published += 1
 
     def _step(self) -> None:
         a, sf = self.a, self.a.safety
         self.sense()
-        # The estimate, the State's stamp and the control step share one instant, taken
-        # after sensing; the State goes out first, so its stamp is when it leaves (its
-        # "ready" is the last step's verdict: one period late, which only delays a start).
+        # The estimate and the control step share one instant, taken after sensing.
         now = time.monotonic()
         est = None if not self.estimator.initialized else self.estimator.estimate_xy(now)
-        if est is not None:
-            self.seq += 1
-            state = State(
-                a.robot_id,
-                self.seq,
-                round(now * 1e9) + a._wall_minus_mono_ns,
-                (est[0], est[1]),
-                (est[2], est[3]),
-                ready=self.ready,
-                go_ns=0 if self.go_mono is None else self.go_wall_ns(),
-            )
-            self.bus.publish_state(state)
-            # Until the fleet has started, a State whose "ready" or "go_ns" differs from
-            # the last pose's is a pose at once: the others wait for this one's "ready",
-            # and a 10 Hz pose would stagger their starts. (Every State was a pose before
-            # the start: with N agents, N^2 full-rate messages, which kept a 16-agent
-            # 100 Hz fleet on a 2-core machine too busy ever to become ready.)
-            flags = (state.ready, state.go_ns)
-            if self.seq % self.pose_every == 0 or (not self.armed and flags != self.pose_flags):
-                self.bus.publish_state(state, pose=True)
-                self.pose_flags = flags
-            a.stats.published += 1
         reason = self.motor_reason(now)
         seen = a._snapshot()
         neighbours, nb_reason = a._neighbours(seen)
