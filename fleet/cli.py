@@ -317,7 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pg.add_argument(
         "--rate", type=_positive(float), metavar="HZ",
-        help="pings per second per link, at most 200 (default: [survey] rate_hz, 25)",
+        help="pings per second per link, at most 200 (default: [survey] rate_hz, 25, "
+        "lowered so that the fleet's survey sends at most 200 pings/s in all)",
     )
     pg.add_argument(
         "--delay-estimate", choices=["rtt", "half_rtt", "clock"],
@@ -507,7 +508,7 @@ def cmd_ping(args: argparse.Namespace) -> int:
     from fleet.bus import Bus
     from fleet.ping_report import missing_links, ping_report
     from fleet.render import render_ping
-    from fleet.survey import MAX_SIZE, SurveyRequest, request_surveys
+    from fleet.survey import MAX_SIZE, SurveyRequest, paced_rate, request_surveys
 
     cfg = _load(args)
     if args.size > MAX_SIZE:
@@ -518,7 +519,7 @@ def cmd_ping(args: argparse.Namespace) -> int:
         samples=args.samples or cfg.survey.samples,
         warmup_s=args.warmup,
         size=args.size,
-        rate_hz=args.rate or cfg.survey.rate_hz,
+        rate_hz=args.rate or paced_rate(cfg.survey.rate_hz, len(cfg.directed_links())),
     )
     mode = args.delay_estimate or cfg.survey.delay_estimate
     timeout = args.timeout or request.duration_s() + 5.0

@@ -53,6 +53,7 @@ from fleet.errors import FleetError
 from fleet.messages import MAX_MESSAGE_BYTES, survey_key
 
 __all__ = [
+    "FLEET_PINGS_PER_S",
     "MAX_RATE_HZ",
     "MAX_SIZE",
     "LinkSamples",
@@ -61,6 +62,7 @@ __all__ = [
     "SurveyRequest",
     "SurveyResponder",
     "decode_answer",
+    "paced_rate",
     "request_surveys",
 ]
 
@@ -68,6 +70,10 @@ log = logging.getLogger(__name__)
 
 MAX_RATE_HZ = 200.0
 """Pings per second per link at most: a survey must not disturb a driving fleet."""
+FLEET_PINGS_PER_S = 200.0
+"""The default pacing keeps the whole fleet's survey under this many pings a second (see
+:func:`paced_rate`): on a 16-robot ring at 25 pings/s per link the survey tripled the
+loops' jitter on a 2-core machine."""
 MAX_SIZE = MAX_MESSAGE_BYTES - 64
 """Largest ping payload (``--size``): a ping must stay under the wire's size limit."""
 MAX_SAMPLES = 1000
@@ -75,6 +81,12 @@ PING_TIMEOUT_S = 3.0
 """A ping not answered within this is lost (pings are pipelined, so a long timeout costs
 nothing but the survey's end on a link that lost some)."""
 _PING_OVERHEAD = 12  # msgpack bytes of {"t1_ns": int, "pad": b""} around the padding
+
+
+def paced_rate(per_link_hz: float, links: int) -> float:
+    """The pings per second per link for a survey of ``links`` links: ``per_link_hz``, but
+    no more than :data:`FLEET_PINGS_PER_S` for the fleet in all."""
+    return min(per_link_hz, FLEET_PINGS_PER_S / max(1, links))
 
 
 class SurveyError(FleetError):

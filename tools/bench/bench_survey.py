@@ -10,7 +10,9 @@ Per fleet size N: one ``fleet emulate`` process and N agent workers
 bench_agent_jitter.py) on loopback Zenoh, a ring of links both ways (2N directed links),
 control at ``--rate``. An operator session connected to every agent asks for the
 surveys exactly as ``fleet ping`` does (:func:`fleet.survey.request_surveys`:
-``--samples`` pings per link at 25 pings/s, 0.2 s of warm-up, every agent at once).
+``--samples`` pings per link at ``fleet ping``'s default pacing, 25 pings/s per link but
+at most 200/s for the fleet (:func:`fleet.survey.paced_rate`: 25/s for 4 robots, 6.25/s
+for 16), 0.2 s of warm-up, every agent at once).
 
 Two windows of ``--duration`` s, one after the other, each opened by SIGUSR1 (which
 clears the agents' timing records):
@@ -62,7 +64,7 @@ def run(
     n: int, rate: float, samples: int, duration_s: float, settle_s: float, arming: str
 ) -> dict[str, Any]:
     from fleet.config import load_config
-    from fleet.survey import SurveyRequest, request_surveys
+    from fleet.survey import SurveyRequest, paced_rate, request_surveys
 
     workdir = c.make_workdir(f"surveybench-{n}-")
     name = f"survbench{os.getpid()}n{n}"
@@ -87,7 +89,8 @@ def run(
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
             raise RuntimeError("not every agent published a diag in 30 s")
         time.sleep(settle_s)
-        request = SurveyRequest(samples=samples, warmup_s=0.2)
+        rate = paced_rate(cfg.survey.rate_hz, len(cfg.directed_links()))
+        request = SurveyRequest(samples=samples, warmup_s=0.2, rate_hz=rate)
         for label in ("quiet", "survey"):
             group.signal_all(signal.SIGUSR1, procs)
             mark0 = c.cpu_mark(group.procs)
