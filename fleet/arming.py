@@ -3,7 +3,9 @@
 Every agent publishes, in its diag, the effective delay tau_ij of each in-link: the
 largest age at use of j's States over the last second (transport, waiting for the
 step, with the clock offset applied) plus its own step time (p99). The verdict takes
-each link's worst of the last :data:`HOLD_S` seconds.
+each link's worst but one of the last :data:`HOLD_S` seconds' values (a single late
+State is a hiccup, not the link's delay: it made strict arming hold the paper's
+physical experiment, whose margin is x1.6-1.9 on its measured delays, in 1 run of 6).
 :class:`MarginWatch` collects those for the whole fleet from everyone's diag and runs
 the exact heterogeneous-delay verdict (:func:`fleet.margin.analyze_measured`) on them,
 so each agent knows whether the fleet as it runs now is inside the margin.
@@ -49,9 +51,18 @@ Arming = Literal["strict", "warn", "off"]
 
 GRID_RATIO = 1.05
 MIN_INTERVAL_S = 5.0
-HOLD_S = 10.0  # a link's delay for the verdict: its worst over this long
+HOLD_S = 10.0  # a link's delay for the verdict: its worst but one over this long
 REFRESH_S = 30.0  # a verdict at least this often while the delays are known
 STALE_S = 5.0  # a link's measurement older than this is unknown again
+
+
+def _worst_but_one(values: list[float]) -> float:
+    """The second largest of five or more per-second worst delays (else the largest): one
+    late State in ten seconds (a scheduling hiccup) is not the link's delay, while a
+    delay that really grew shows in every second."""
+    if len(values) < 5:
+        return max(values)
+    return sorted(values)[-2]
 
 
 def quantize_up(tau_s: float) -> float:
@@ -174,7 +185,7 @@ class MarginWatch:
         now = time.monotonic()
         with self._lock:
             taus = {
-                k: max(t for _, t in q)
+                k: _worst_but_one([t for _, t in q])
                 for k, q in self._tau.items()
                 if q and now - q[-1][0] <= STALE_S
             }
