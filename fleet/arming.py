@@ -81,7 +81,6 @@ class MarginVerdict:
     delay_scale_margin: float | None
     delays: Mapping[tuple[str, str], float]  # the (rounded-up) delays it is for, s
     missing: tuple[tuple[str, str], ...]  # links without a (fresh) measurement
-    computed_mono: float
 
     def explain(self, robot_id: str) -> str:
         """Why ``robot_id`` may not move, naming its worst in-link, or ``""``."""
@@ -213,7 +212,7 @@ class MarginWatch:
         while not self._stop.wait(0.2):
             delays, missing = self.current_delays()
             if missing:
-                self._publish(MarginVerdict(None, None, delays, missing, time.monotonic()))
+                self._publish(MarginVerdict(None, None, delays, missing))
                 last = None
                 continue
             if pending is not None:
@@ -226,7 +225,7 @@ class MarginWatch:
                     stable, margin = False, 0.0
                 pending = None
                 self.computed += 1
-                self._publish(MarginVerdict(stable, margin, pending_for, (), time.monotonic()))
+                self._publish(MarginVerdict(stable, margin, pending_for, ()))
             now = time.monotonic()
             due = self._needs_verdict(delays, last) or now - last_start >= REFRESH_S
             if due and now - last_start >= MIN_INTERVAL_S:

@@ -425,16 +425,7 @@ class Bus:
         by which the clock filter ranks exchanges, is still the whole round trip from t1.
         The query carries t1 on the wire, as DESIGN.md says.
         """
-        done = threading.Event()
-        got: list[PingTimes | None] = []
-
-        def finish(times: PingTimes | None) -> None:
-            got.append(times)
-            done.set()
-
-        t1b = self.ping_start(peer_id, timeout_s, b"", finish)
-        done.wait(timeout_s + 1.0)
-        times = got[0] if got else None
+        times, t1b = self._ping_blocking(peer_id, timeout_s, b"")
         if times is None:
             return None
         t1, t2, t3, t4 = times
@@ -449,6 +440,13 @@ class Bus:
         """One PING exchange with ``peer_id``, carrying ``pad`` both ways: the four
         timestamps ``(t1, t2, t3, t4)`` (t1, t4 on our clock, t2, t3 on the peer's),
         or ``None`` without a valid reply within ``timeout_s``. Blocks the caller."""
+        return self._ping_blocking(peer_id, timeout_s, pad)[0]
+
+    def _ping_blocking(
+        self, peer_id: str, timeout_s: float, pad: bytes
+    ) -> tuple[PingTimes | None, int]:
+        """:meth:`ping_start`, waited for: the exchange's timestamps (or ``None``) and
+        t1b, our clock when the ``get()`` call returned."""
         done = threading.Event()
         result: list[PingTimes | None] = []
 
@@ -456,9 +454,9 @@ class Bus:
             result.append(times)
             done.set()
 
-        self.ping_start(peer_id, timeout_s, pad, finish)
+        t1b = self.ping_start(peer_id, timeout_s, pad, finish)
         done.wait(timeout_s + 1.0)
-        return result[0] if result else None
+        return (result[0] if result else None), t1b
 
     def ping_start(
         self,

@@ -499,28 +499,34 @@ def _read_endpoints(path: str) -> list[str]:
     return list(robots.values())
 
 
+_SURVEY_FLAGS = {"samples": "-n/--samples", "warmup_s": "-w/--warmup", "size": "-s/--size",
+                 "rate_hz": "--rate"}
+
+
 def cmd_ping(args: argparse.Namespace) -> int:
     import threading
     import time
 
+    from pydantic import ValidationError
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from fleet.bus import Bus
     from fleet.ping_report import missing_links, ping_report
     from fleet.render import render_ping
-    from fleet.survey import MAX_SIZE, SurveyRequest, paced_rate, request_surveys
+    from fleet.survey import SurveyRequest, paced_rate, request_surveys
 
     cfg = _load(args)
-    if args.size > MAX_SIZE:
-        raise ConfigError("--size", "size", f"{args.size} bytes is over the limit of {MAX_SIZE}")
-    if args.rate is not None and args.rate > 200:
-        raise ConfigError("--rate", "rate", f"{args.rate:g} pings/s per link is over 200")
-    request = SurveyRequest(
-        samples=args.samples or cfg.survey.samples,
-        warmup_s=args.warmup,
-        size=args.size,
-        rate_hz=args.rate or paced_rate(cfg.survey.rate_hz, len(cfg.directed_links())),
-    )
+    try:
+        request = SurveyRequest(
+            samples=args.samples or cfg.survey.samples,
+            warmup_s=args.warmup,
+            size=args.size,
+            rate_hz=args.rate or paced_rate(cfg.survey.rate_hz, len(cfg.directed_links())),
+        )
+    except ValidationError as exc:  # the survey's own bounds, named by their flag
+        bad = exc.errors(include_url=False)[0]
+        flag = _SURVEY_FLAGS.get(str(bad["loc"][0]), str(bad["loc"][0]))
+        raise ConfigError(flag, "", f"{bad['input']!r}: {bad['msg']}") from None
     mode = args.delay_estimate or cfg.survey.delay_estimate
     timeout = args.timeout or request.duration_s() + 5.0
     targets = list(dict.fromkeys(d.target for d in cfg.directed_links()))

@@ -171,8 +171,7 @@ class SurveyResponder:
         self._busy = threading.Lock()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
-        self.surveys = 0  # answered, for tests and the diag
-        self.refused = 0
+        self.refused = 0  # requests answered with an error (bad, or busy)
 
     def start(self) -> SurveyResponder:
         self.bus.declare_queryable(survey_key(self.bus.prefix, self.robot_id), self._on_query)
@@ -211,7 +210,6 @@ class SurveyResponder:
             if self._stop.is_set():
                 return
             query.reply(query.key_expr, self._encode(links))
-            self.surveys += 1
         except Exception as exc:  # an answer is owed whatever happens; the agent goes on
             log.exception("%s: survey failed", self.robot_id)
             with contextlib.suppress(zenoh.ZError):

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Literal, Self
 
-__all__ = ["Impairment", "Proxy", "ProxyStats"]
+__all__ = ["Impairment", "Proxy", "ProxyStats", "nonblocking_listener"]
 
 logger = logging.getLogger(__name__)
 
@@ -312,6 +312,23 @@ def _chunk_size(imp: Impairment) -> int:
     return max(512, min(_MAX_CHUNK, int(imp.bandwidth / 500)))
 
 
+def nonblocking_listener(address: tuple[str, int], backlog: int) -> socket.socket:
+    """A non-blocking TCP socket listening on ``address`` (IPv6 if the host has a ``:``),
+    with SO_REUSEADDR so that a server restarted on a fixed port does not wait out
+    TIME_WAIT. ``OSError`` (the port is taken, say) propagates, the socket closed."""
+    family = socket.AF_INET6 if ":" in address[0] else socket.AF_INET
+    listener = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(address)
+        listener.listen(backlog)
+        listener.setblocking(False)
+    except OSError:
+        listener.close()
+        raise
+    return listener
+
+
 class Proxy:
     """Forward 127.0.0.1:``port`` to ``target_host``:``target_port`` through impairments.
 
@@ -371,16 +388,7 @@ class Proxy:
         if self._started:
             raise RuntimeError("the proxy was already started (a stopped proxy cannot restart)")
         self._started = True
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        try:
-            # A proxy restarted on a fixed port must not wait out TIME_WAIT.
-            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            listener.bind(self._listen)
-            listener.listen(64)
-            listener.setblocking(False)
-        except OSError:
-            listener.close()
-            raise
+        listener = nonblocking_listener(self._listen, 64)
         self._listener = listener
         self._port = listener.getsockname()[1]
         self._wake_r, self._wake_w = socket.socketpair()

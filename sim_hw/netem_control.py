@@ -54,7 +54,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
 
-from sim_hw.netem import Impairment, Proxy
+from sim_hw.netem import Impairment, Proxy, nonblocking_listener
 
 __all__ = [
     "ControlError",
@@ -175,16 +175,7 @@ class ControlServer:
                     "the control server was already started (a stopped one cannot restart)"
                 )
             self._started = True
-        family = socket.AF_INET6 if ":" in self._bind[0] else socket.AF_INET
-        listener = socket.socket(family, socket.SOCK_STREAM)
-        try:
-            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            listener.bind(self._bind)
-            listener.listen(MAX_CLIENTS)
-            listener.setblocking(False)
-        except OSError:
-            listener.close()
-            raise
+        listener = nonblocking_listener(self._bind, MAX_CLIENTS)
         self._listener = listener
         self._port = listener.getsockname()[1]
         self._wake_r, self._wake_w = socket.socketpair()
