@@ -49,6 +49,7 @@ Exceptions (all from :mod:`firmware_iface.errors`)::
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import threading
 import time
@@ -689,12 +690,29 @@ class UwbTag:
                 return
 
 
+def _error_kind(exc: Exception) -> str:
+    if isinstance(exc, DeviceTimeoutError):
+        return "timeout"
+    if isinstance(exc, ProtocolError):
+        return "protocol"
+    if isinstance(exc, UwbError):
+        return "tag"
+    return "device"
+
+
 class UwbPoller:
     """A daemon thread polling a :class:`UwbTag`; keeps going through errors, keeps the latest.
 
     ``latest()`` gives the newest reading, ``wait_next(timeout)`` blocks for a fresh one,
-    ``last_error`` holds the most recent failure (cleared by the next success).
+    ``last_error`` holds the most recent failure (cleared by the next success), and
+    ``errors`` counts the failed polls by kind (``timeout``, ``protocol``, ``device``,
+    ``tag``: the tag answered with an error status). A failure is logged when its kind
+    differs from the last poll's, and at most every ``LOG_EVERY_S`` while it repeats
+    with good polls in between, so a tag garbling every other answer is seen, not a
+    line per poll.
     """
+
+    LOG_EVERY_S = 10.0
 
     def __init__(self, tag: UwbTag, rate_hz: float, *, ranges: bool = False) -> None:
         if rate_hz <= 0:
@@ -703,6 +721,8 @@ class UwbPoller:
         self.rate_hz = rate_hz
         self.ranges = ranges
         self.last_error: Exception | None = None
+        self.errors: dict[str, int] = {}
+        self._logged: dict[str, float] = {}
         self._latest: Reading | None = None
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -752,8 +772,14 @@ class UwbPoller:
             except (DeviceError, DeviceTimeoutError, ProtocolError, UwbError) as exc:
                 if self.tag.closed:
                     return
-                if type(exc) is not type(self.last_error):
-                    _log.warning("%s", exc)
+                kind = _error_kind(exc)
+                self.errors[kind] = self.errors.get(kind, 0) + 1
+                if (
+                    type(exc) is not type(self.last_error)
+                    and started - self._logged.get(kind, -math.inf) >= self.LOG_EVERY_S
+                ):
+                    self._logged[kind] = started
+                    _log.warning("%s (%d %s errors so far)", exc, self.errors[kind], kind)
                 self.last_error = exc
             else:
                 self.last_error = None

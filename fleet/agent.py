@@ -11,13 +11,23 @@ One :class:`Agent` drives one robot (DESIGN.md "Data flow on one robot")::
              fleet.safety (geofence, separation) -> kinematics (heading hold)
                             -> wheel limit -> SETPOINT -> motor board
 
-Clocks. Each State is stamped with its sender's wall clock. :class:`~fleet.clock_sync.
+From the controller on, a tick is :class:`~fleet.control_step.ControlCore`'s pure
+function of its inputs (the sensing side here decides whether the robot may move);
+``log_path`` logs both sides of every tick, so a run can be re-checked offline.
+
+Clocks. Each State, ping and diag is stamped with the sender's *fleet clock*: its wall
+clock read once at start, then moved on by ``time.monotonic()`` (:meth:`Agent.clock_ns`),
+so a step of the wall clock while the agent runs (NTP, an operator) moves no stamp and
+the States and the pings that place them stay on one timeline. :class:`~fleet.clock_sync.
 ClockSync` pings every in-neighbour (NTP-style, ``Bus.ping``) and keeps the offset of the
-minimum-delay exchange; a neighbour's stamp minus that offset is our wall clock, which is
-mapped onto ``time.monotonic()`` (the controller's time base) with the wall-minus-
-monotonic offset taken at start. A neighbour whose offset is not known yet is not used
-(the robot holds with reason ``clock_sync``). ``clock_offset_ns`` shifts this agent's
-wall clock: a robot without NTP, for tests on one host.
+minimum-delay exchange, restarting at once when an exchange shows the offset stepped (a
+neighbour restarted on another clock); a neighbour's stamp minus that offset is on our
+fleet clock, hence on our monotonic clock, the controller's time base. A neighbour whose
+offset is not known yet, or whose stamps are more than ``FUTURE_TOL_S`` in our future,
+is not used (the robot holds with reason ``clock_sync``). A neighbour whose liveliness
+token goes (its agent stopped or crashed) holds the robot at once (``neighbour_gone``),
+and its seq and offset are forgotten for its next run. ``clock_offset_ns`` shifts this
+agent's wall clock: a robot without NTP, for tests on one host.
 
 Heading. UWB gives no heading, so the robot must be placed at heading 0 (x of its body
 along the room's x) and the agent holds it there: the heading is integrated from the
@@ -31,8 +41,9 @@ being sent so the board's watchdog of :data:`WATCHDOG_MS` stays fed, controller 
 on resume) while any of these holds, checked in this order: the board's e-stop is
 engaged, the motor link is lost or its encoder reports are older than
 ``motor_stale_s``, there is no position yet, the last UWB reading is older than
-``uwb_stale_s``, a neighbour's clock offset is unknown, a neighbour's State is older than
-``neighbour_stale_s``; and, until the robot has first moved, some robot of the fleet has
+``uwb_stale_s``, a neighbour's clock offset is unknown, a neighbour's liveliness token
+has gone, a neighbour's State is older than ``neighbour_stale_s`` (or too far in the
+future); and, until the robot has first moved, some robot of the fleet has
 not reported itself ready, or the start the fleet agreed on has not come
 (``start_together``: each State carries ``ready``, true when none of the conditions
 before holds the sender, and ``go_ns``, the start it proposes; see
@@ -54,6 +65,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -63,22 +75,19 @@ from firmware_iface.errors import DeviceError, FirmwareError
 from firmware_iface.motor import MotorBoard, Received
 from firmware_iface.motor_messages import EncoderReport
 from firmware_iface.uwb import Reading, UwbPoller, UwbTag
+from fleet.agent_log import AgentLog, agent_metadata
 from fleet.arming import MarginWatch
 from fleet.bus import Bus
 from fleet.clock_sync import ClockSync, wall_minus_monotonic_ns
 from fleet.config import SIM_DEVICE, FleetConfig
-from fleet.controller import ConsensusController, ControllerParams, Link, TimedState
+from fleet.control_step import NO_POSITION, ControlCore, TickInput, TickOutput
+from fleet.controller import Link
 from fleet.diag import RingStats, encode_diag, percentiles_ms
 from fleet.errors import FleetError
 from fleet.estimator import PlanarEstimator
-from fleet.kinematics import (
-    OmniGeometry,
-    limit_wheel_speeds3,
-    wheels_to_world_xy,
-    world_to_wheels_xy,
-)
+from fleet.kinematics import wheels_to_world_xy
 from fleet.messages import SeqFilter, State
-from fleet.safety import Fence, guard_velocity
+from fleet.safety import Fence
 from fleet.survey import SurveyResponder
 
 __all__ = ["WATCHDOG_MS", "Agent", "AgentStats"]
@@ -87,13 +96,8 @@ log = logging.getLogger(__name__)
 
 WATCHDOG_MS = 250
 UWB_RATE_MAX_HZ = 10.0
-WHEEL_LIMIT_FRACTION = 0.9  # of the board's speed limit, which NACKs anything above
-MAX_LINEAR_SPEED_MPS = 1.2  # the robot's top speed in its slowest direction
-K_HEADING = 2.0  # 1/s: heading-hold gain
-MAX_OMEGA = 1.0  # rad/s
 DIAG_PERIOD_S = 1.0
 GUARD_LOG_S = 5.0
-SLIDE = 1.0  # fleet.safety's keep-right rule, so that robots in each other's way pass
 POSE_RATE_HZ = 10.0  # <prefix>/<id>/pose: every robot's position for everyone
 TIMING_WINDOW_S = 60.0
 PROCESSING_WINDOW_S = 10.0
@@ -102,10 +106,13 @@ PROCESSING_WINDOW_S = 10.0
 ESTOP = "estop"
 MOTOR_LOST = "motor_lost"
 MOTOR_STALE = "motor_stale"
-NO_POSITION = "no_position"
 UWB_STALE = "uwb_stale"
 CLOCK_SYNC = "clock_sync"
 NEIGHBOUR_STALE = "neighbour_stale"
+NEIGHBOUR_GONE = "neighbour_gone"  # its liveliness token went: the agent stopped or crashed
+# A neighbour's State stamped further ahead of our clock than this has an offset that
+# cannot be right yet (its clock stepped, or it restarted on another): not extrapolated.
+FUTURE_TOL_S = 0.1
 WAITING_FOR_FLEET = "waiting_for_fleet"
 STARTING = "starting"  # the fleet is ready; the agreed start time has not come yet
 
@@ -162,7 +169,8 @@ class Agent:
     ``motor_url``/``uwb_url`` override the robot's configured devices (which must then not
     be ``"sim"``: the emulator's ptys are given explicitly). ``zenoh`` is the session
     config (see :func:`fleet.bus.zenoh_config`). ``release_estop`` lets the agent release
-    an e-stop it finds engaged at start.
+    an e-stop it finds engaged at start. ``log_path``: write every control tick's inputs
+    and outputs there (:mod:`fleet.agent_log`), for ``fleet replay --check``.
     """
 
     def __init__(
@@ -175,6 +183,7 @@ class Agent:
         zenoh: zenoh.Config,
         clock_offset_ns: int = 0,
         release_estop: bool = False,
+        log_path: str | Path | None = None,
     ) -> None:
         robots = {r.id: r for r in cfg.robots}
         if robot_id not in robots:
@@ -193,10 +202,12 @@ class Agent:
         self.zenoh_config = zenoh
         self.safety = cfg.safety
         try:
-            self.fence: Fence | None = Fence.from_room(cfg.room, cfg.safety.fence_margin)
+            Fence.from_room(cfg.room, cfg.safety.fence_margin)  # fail before any device
         except ValueError as exc:
             raise FleetError(f"[safety]: {exc}") from None
         self.release_estop = release_estop
+        self.log_path = None if log_path is None else Path(log_path)
+        self.log: AgentLog | None = None  # open while running, with log_path
         self.period_s = 1.0 / cfg.fleet.rate_hz
         self.links = {
             d.source: Link(d.weight, np.array(robots[d.source].offset))
@@ -224,11 +235,44 @@ class Agent:
         self._survey: SurveyResponder | None = None
         self._clock_sync: ClockSync | None = None
         self._bus: Bus | None = None
-        self._wall_minus_mono_ns = wall_minus_monotonic_ns(self.clock_ns)
+        # The fleet clock: the wall clock read once, at start, then carried on by the
+        # monotonic clock (module doc, "Clocks").
+        self._wall_minus_mono_ns = wall_minus_monotonic_ns(self.wall_ns)
+        self._alive: dict[str, bool] = {}  # robot -> its liveliness token is present
+        self.liveliness_lost: dict[str, int] = {}
 
-    def clock_ns(self) -> int:
+    def wall_ns(self) -> int:
         """This robot's wall clock (ns since the epoch, plus ``clock_offset_ns``)."""
         return time.time_ns() + self._clock_offset_ns
+
+    def clock_ns(self) -> int:
+        """The fleet clock: every State, ping and diag stamp. It is the wall clock at
+        start, moved on by the monotonic clock, so a step of the wall clock while the
+        agent runs (NTP, an operator) moves no stamp: the stamps of the States and of the
+        pings that measure their offset stay on one timeline."""
+        return time.monotonic_ns() + self._wall_minus_mono_ns
+
+    def _on_alive(self, robot_id: str, alive: bool) -> None:
+        with self._lock:
+            was = self._alive.get(robot_id)
+            self._alive[robot_id] = alive
+            if alive or not was:
+                if alive and was is False:
+                    log.info("%s: %s is back (liveliness)", self.robot_id, robot_id)
+                return
+            self.liveliness_lost[robot_id] = self.liveliness_lost.get(robot_id, 0) + 1
+            # Its next States come from a new run: a new seq, maybe another clock.
+            self._seq.forget(robot_id)
+            self._seq_pose.forget(robot_id)
+            self._seen.pop(robot_id, None)
+        if robot_id in self.links and self._clock_sync is not None:
+            self._clock_sync.forget(robot_id)
+        log.warning("%s: %s's liveliness token is gone (its agent stopped, or the link "
+                    "to it is down)", self.robot_id, robot_id)
+
+    def gone(self, robot_id: str) -> bool:
+        """Whether ``robot_id``'s token was seen and has gone since."""
+        return self._alive.get(robot_id) is False
 
     # -- other robots' States (Zenoh threads) ----------------------------------------------
 
@@ -264,10 +308,12 @@ class Agent:
         with self._lock:
             return dict(self._seen)
 
-    def _neighbours(self, seen: dict[str, _Seen]) -> tuple[dict[str, TimedState], str]:
-        """In-neighbours' latest States on our monotonic clock (s), and the first hold
-        reason they give (``""`` if none)."""
-        out: dict[str, TimedState] = {}
+    def _neighbours(
+        self, seen: dict[str, _Seen]
+    ) -> tuple[dict[str, tuple[float, float, float, float, float]], str]:
+        """In-neighbours' latest States as ``(t, x0, x1, v0, v1)``, t on our monotonic
+        clock (s), and the first hold reason they give (``""`` if none)."""
+        out: dict[str, tuple[float, float, float, float, float]] = {}
         sync = self._clock_sync
         for j in self.links:
             got = seen.get(j)
@@ -279,7 +325,7 @@ class Agent:
             s = got.state
             t_ns = s.t_ns - offset - self._wall_minus_mono_ns
             (x0, x1), (v0, v1) = s.pos, s.vel
-            out[j] = TimedState.of_floats(t_ns / 1e9, x0, x1, v0, v1)
+            out[j] = (t_ns / 1e9, x0, x1, v0, v1)
         return out, ""
 
     def neighbour_states(self) -> int:
@@ -337,6 +383,13 @@ class Agent:
             motor = MotorBoard(self.motor_url)
             motor.configure(WATCHDOG_MS, max(1, min(1000, round(self.cfg.fleet.rate_hz))))
             info = motor.info()
+            if self.log_path is not None:
+                self.log = AgentLog(
+                    self.log_path,
+                    agent_metadata(
+                        self.cfg, self.robot_id, info.wheel_radius_m, info.base_radius_m
+                    ),
+                )
             self._check_estop(motor)
             tag = UwbTag(self.uwb_url)
             poller = UwbPoller(tag, min(UWB_RATE_MAX_HZ, self.cfg.fleet.rate_hz)).start()
@@ -346,6 +399,7 @@ class Agent:
             ids = frozenset(self.cfg.robot_ids)
             bus.subscribe_states(self._on_state, ids, senders=self.links)
             bus.subscribe_states(self._on_pose, ids, kind="pose")
+            bus.subscribe_alive(self._on_alive)
             self._clock_sync = ClockSync(bus.ping, self.links).start()
             self._survey = SurveyResponder(
                 bus,
@@ -369,6 +423,7 @@ class Agent:
                 self._stop_motor(motor, estop)
             self.stats.stopped = True
             for closer in (
+                self.log.close if self.log is not None else None,
                 poller.stop if poller is not None else None,
                 tag.close if tag is not None else None,
                 bus.close if bus is not None else None,
@@ -471,6 +526,7 @@ class Agent:
             "processing_ms": processing,
             "margin": self._margin_diag(),
             "drops": self.drops(),
+            "liveliness_lost": dict(self.liveliness_lost),
             "safety": {
                 "driving": not st.stopped,
                 "reason": st.stop_reason,
@@ -492,24 +548,12 @@ class _Loop:
         self.motor = motor
         self.poller = poller
         self.bus = bus
-        self.geometry = OmniGeometry(info.wheel_radius_m, info.base_radius_m)
-        self.wheel_limit = WHEEL_LIMIT_FRACTION * MAX_LINEAR_SPEED_MPS / info.wheel_radius_m
-        self.rad_per_tick = 2.0 * math.pi / info.ticks_per_rev
-        cfg, sf = agent.cfg, agent.safety
-        self.controller = ConsensusController(
-            ControllerParams(
-                k1=cfg.gains.k1,
-                k2=cfg.gains.k2,
-                offset=agent.offset,
-                period_s=agent.period_s,
-                self_delay=cfg.fleet.self_delay,
-                max_speed=sf.max_speed,
-                max_accel=sf.max_accel,
-                max_age_s=sf.neighbour_stale_s,
-                history_s=max(1.0, 2 * sf.neighbour_stale_s),
-            ),
-            agent.links,
+        self.core = ControlCore.from_board(
+            agent.cfg, agent.robot_id, info.wheel_radius_m, info.base_radius_m
         )
+        self.geometry = self.core.geometry
+        self.rad_per_tick = 2.0 * math.pi / info.ticks_per_rev
+        self.tick = 0
         self.estimator = PlanarEstimator()
         self.heading = 0.0
         self.last_enc: Received[EncoderReport] | None = None
@@ -669,8 +713,8 @@ class _Loop:
         # holds the robot anyway, not a delay.
         with a._lock:
             for j, got in neighbours.items():
-                if now - got.t <= sf.neighbour_stale_s:
-                    a._nb[j].ages.append(now - got.t)
+                if now - got[0] <= sf.neighbour_stale_s:
+                    a._nb[j].ages.append(now - got[0])
         if not reason:
             if est is None:
                 reason = NO_POSITION
@@ -680,57 +724,59 @@ class _Loop:
                 reason = nb_reason
             else:
                 for j in a.links:
+                    if a.gone(j):
+                        reason = f"{NEIGHBOUR_GONE}:{j}"
+                        break
                     s = neighbours.get(j)
-                    if s is None or now - s.t > sf.neighbour_stale_s:
+                    if s is None or now - s[0] > sf.neighbour_stale_s:
                         reason = f"{NEIGHBOUR_STALE}:{j}"
+                        break
+                    if s[0] - now > FUTURE_TOL_S:
+                        reason = f"{CLOCK_SYNC}:{j}"
                         break
                 else:
                     reason = a.margin_reason()
         self.ready = not reason
         if not reason and not self.armed:
             reason = self.fleet_reason(now, seen)
-        if reason or est is None:
-            self.hold(reason or NO_POSITION)
+        others: list[tuple[float, float]] = []
+        if not reason and est is not None:
+            for rid, g in seen.items():
+                dt_seen = now - g.rx_mono
+                if rid != a.robot_id and dt_seen <= sf.neighbour_stale_s:
+                    (px, py), (pvx, pvy) = g.state.pos, g.state.vel
+                    others.append((px + pvx * dt_seen, py + pvy * dt_seen))
+        self.tick += 1
+        inp = TickInput(self.tick, now, est, self.heading, neighbours, tuple(others), reason)
+        out = self.core.tick(inp)
+        if a.log is not None:
+            a.log.write(inp, out, a.clock_ns())
+        if not out.driving:
+            self.hold(out.reason)
             return
         if a.stats.stopped:
             log.info("%s: driving", a.robot_id)
         a.stats.stopped = False
         a.stats.stop_reason = ""
-        x0, x1, v0, v1 = est
-        out = self.controller.step(now, (x0, x1), (v0, v1), neighbours)
-        others = []
-        for rid, g in seen.items():
-            dt_seen = now - g.rx_mono
-            if rid != a.robot_id and dt_seen <= sf.neighbour_stale_s:
-                (px, py), (pvx, pvy) = g.state.pos, g.state.vel
-                others.append((px + pvx * dt_seen, py + pvy * dt_seen))
-        guarded = guard_velocity(
-            out.v_cmd, (x0, x1), a.fence, others, sf.min_separation, sf.max_accel, slide=SLIDE
-        )
-        for action in guarded.actions - self.guarding:
+        self.count_guard(now, out)
+        self.send(*out.wheels)
+
+    def count_guard(self, now: float, out: TickOutput) -> None:
+        a = self.a
+        actions = frozenset(out.guard)
+        for action in actions - self.guarding:
             # an episode's first step, at most one line per rule per GUARD_LOG_S
             if now - self.guard_logged.get(action, -math.inf) >= GUARD_LOG_S:
                 self.guard_logged[action] = now
                 log.warning(
                     "%s: %s guard acting (nearest robot %.2f m; %d steps so far)",
-                    a.robot_id, action, guarded.nearest_m, a.stats.actions.get(action, 0),
+                    a.robot_id, action,
+                    math.inf if out.nearest_m is None else out.nearest_m,
+                    a.stats.actions.get(action, 0),
                 )
-        self.guarding = guarded.actions
-        if guarded.actions:
-            for action in guarded.actions:
-                a.stats.actions[action] = a.stats.actions.get(action, 0) + 1
-            # The command actually sent is the controller's state from here on (else it
-            # winds up against the wall or the other robot and the robots chatter in a
-            # jam). The price: what the guard takes away or adds (its keep-right slide)
-            # changes the fleet's total momentum, which the law conserves on a symmetric
-            # graph, so a fleet that had to dodge can end up drifting slowly.
-            self.controller.v_cmd = guarded.v.copy()
-        omega = max(-MAX_OMEGA, min(MAX_OMEGA, -K_HEADING * self.heading))
-        gv = guarded.v
-        w0, w1, w2 = world_to_wheels_xy(
-            float(gv[0]), float(gv[1]), self.heading, omega, self.geometry
-        )
-        self.send(*limit_wheel_speeds3(w0, w1, w2, self.wheel_limit))
+        self.guarding = actions
+        for action in actions:
+            a.stats.actions[action] = a.stats.actions.get(action, 0) + 1
 
     def fleet_reason(self, now: float, seen: dict[str, _Seen]) -> str:
         """``start_together``: why this ready robot may not move yet, or "" (and it is
@@ -787,7 +833,6 @@ class _Loop:
             log.warning("%s: holding: %s", a.robot_id, reason)
         a.stats.stopped = True
         a.stats.stop_reason = reason
-        self.controller.reset()
         self.send(0.0, 0.0, 0.0)
 
     def send(self, w0: float, w1: float, w2: float) -> None:
@@ -808,6 +853,7 @@ class _Loop:
             "uwb": {
                 "fixes": self.a.stats.uwb_fixes,
                 "rejected": self.a.stats.uwb_rejected,
+                "errors": dict(self.poller.errors),  # failed polls by kind
                 "age_ms": None if reading is None else round((now - reading.t_ns / 1e9) * 1e3, 2),
             },
             "motor": {

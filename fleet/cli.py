@@ -15,6 +15,7 @@ import json
 import math
 import os
 import sys
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from contextlib import nullcontext
@@ -249,6 +250,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="stop after this many wall-clock seconds (default: run until Ctrl-C)",
     )
+    em.add_argument(
+        "--control-file",
+        metavar="FILE",
+        help="serve the devices' fault hooks (unplug, freeze, garbage...) on a loopback "
+        'port and write {"emulator_control": "127.0.0.1:PORT"} here (atomically, before '
+        "--devices-json; removed at exit), for python -m sim_hw.emulator_control",
+    )
     em.set_defaults(func=cmd_emulate)
 
     ag = sub.add_parser(
@@ -287,6 +295,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive(float),
         metavar="SECONDS",
         help="stop after this many wall-clock seconds (default: run until Ctrl-C)",
+    )
+    ag.add_argument(
+        "--log",
+        metavar="FILE",
+        help="write every control tick's inputs and outputs into this MCAP file, for "
+        "fleet replay --check (a write error is logged; the robot goes on)",
     )
     ag.set_defaults(func=cmd_agent)
 
@@ -380,7 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
         "process per robot over Zenoh on loopback; show each robot live; at the end (or "
         "Ctrl-C) stop everything, judge the formation on the emulator's ground truth and "
         "write summary.json, plot.png, endpoints.json (as soon as the agents are up), "
-        "netem.json (for python -m sim_hw.netem_control) and the logs into --out. "
+        "netem.json (for python -m sim_hw.netem_control), run.mcap and agents/<id>.mcap "
+        "(unless --no-record) and the logs into --out. "
         "Default: the paper's physical experiment (four robots). Exit 3 when the fleet "
         "did not converge (formation error >= 5 cm or velocity spread >= 2 cm/s).",
     )
@@ -412,7 +427,42 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed", type=_non_negative_int, default=0, metavar="N", help="noise seed (default 0)"
     )
     dm.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    dm.add_argument(
+        "--no-record",
+        action="store_true",
+        help="do not record (by default the fleet goes to DIR/run.mcap through fleet "
+        "record, and each agent's ticks to DIR/agents/<id>.mcap for fleet replay --check)",
+    )
     dm.set_defaults(func=cmd_demo)
+
+    rt = sub.add_parser(
+        "router",
+        help="a Zenoh router in this process, for fleets spread over several hosts",
+        description="Run a Zenoh router for the fleet: agents on other hosts (or network "
+        "namespaces) join it as clients (fleet agent -m client -e tcp/ROUTER:PORT), and "
+        "so do the tools (fleet ping, monitor, record with -m client -e ...). Prints "
+        "robots as their liveliness tokens come and go; runs until Ctrl-C or SIGTERM "
+        "(exit 0). Multicast scouting is off unless --multicast-scouting.",
+    )
+    rt.add_argument("--config", "-C", required=True, metavar="F", help="fleet.toml")
+    rt.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447 "
+                    "(default: [zenoh] listen)")
+    rt.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="another router to link to (repeatable)")
+    rt.add_argument("-c", "--zenoh-config", metavar="FILE", help="a Zenoh config file (json5)")
+    rt.add_argument("--multicast-scouting", action="store_true",
+                    help="let Zenoh's multicast scouting find peers and routers")
+    rt.add_argument("--duration", type=_positive(float), metavar="SECONDS",
+                    help="stop after this long (default: until Ctrl-C)")
+    rt.set_defaults(func=cmd_router)
+
+    from fleet import cli_record  # imports this module's helpers
+
+    cli_record.add_parsers(sub)
+    from fleet import cli_security  # imports this module's helpers
+
+    cli_security.add_parsers(sub)
     return parser
 
 
@@ -479,6 +529,9 @@ def _zenoh_from_args(args: argparse.Namespace, cfg: FleetConfig) -> Any:
             multicast_scouting=False if args.no_multicast_scouting else None,
             gossip_scouting=False if args.no_gossip_scouting else None,
             config_file=args.zenoh_config,
+            # an agent is its robot ([zenoh] security); a tool its operator identity
+            identity=getattr(args, "robot", None),
+            fleet=cfg,
         )
     except zenoh.ZError as exc:
         raise FleetError(f"bad Zenoh settings: {exc}") from None
@@ -637,6 +690,47 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return EXIT_OK if snap["verdict"]["stable"] is True else EXIT_UNSTABLE
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from fleet.router import Router
+
+    cfg = _load(args)
+    router = Router(
+        cfg, args.listen, args.connect, config_file=args.zenoh_config,
+        multicast_scouting=bool(args.multicast_scouting),
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    err = Console(stderr=True)
+    try:
+        with router:
+            info = router.info()
+            err.print(f"fleet router {info.get('zid', '?')}: listening on "
+                      f"{', '.join(router.listen)}", highlight=False)
+            known: list[str] = []
+            deadline = None if args.duration is None else time.monotonic() + args.duration
+            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                now = router.robots()
+                if now != known:
+                    came = sorted(set(now) - set(known))
+                    went = sorted(set(known) - set(now))
+                    err.print(f"fleet router: robots {', '.join(now) or '-'}"
+                              + (f" (+{', '.join(came)})" if came else "")
+                              + (f" (-{', '.join(went)})" if went else ""), highlight=False)
+                    known = now
+                stop.wait(0.5)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return EXIT_OK
+
+
 def _peak_speed_sim(cfg: FleetConfig) -> float:
     """Largest robot speed in a 30 s transient at zeta = noise_bound (gain design)."""
     import numpy as np
@@ -738,11 +832,13 @@ class _StopSignal(BaseException):
 
 
 def cmd_emulate(args: argparse.Namespace) -> int:
+    import contextlib
     import signal
     import time
 
     # DESIGN.md: fleet imports sim_hw only where the CLI launches the emulator.
     from sim_hw.emulator import EmulatedRobot, FleetEmulator, shift_into_room
+    from sim_hw.emulator_control import EmulatorControlServer, write_control_file
     from sim_hw.truth_log import TruthLog
     from sim_hw.world import WorldConfig
 
@@ -791,6 +887,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
 
     previous: dict[signal.Signals, Any] = {}
     truth: TruthLog | None = None
+    control: EmulatorControlServer | None = None
     try:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
@@ -802,6 +899,16 @@ def cmd_emulate(args: argparse.Namespace) -> int:
                 except OSError as exc:
                     raise FleetError(
                         f"--truth {args.truth}: cannot write: {exc.strerror or exc}"
+                    ) from None
+            if args.control_file:
+                # Before the devices file: whoever waits for that one finds this too.
+                control = EmulatorControlServer(emu).start()
+                try:
+                    write_control_file(args.control_file, control.address)
+                except OSError as exc:
+                    raise FleetError(
+                        f"--control-file {args.control_file}: cannot write: "
+                        f"{exc.strerror or exc}"
                     ) from None
             devices = emu.devices()
             # The table first: a script that waits for the JSON may signal at once, and
@@ -821,6 +928,11 @@ def cmd_emulate(args: argparse.Namespace) -> int:
                 time.sleep(left)
         finally:
             stopping = True
+            if control is not None:
+                control.stop()
+                # A dead port in a run's files would only mislead the next tool.
+                with contextlib.suppress(OSError):
+                    os.unlink(args.control_file)
             if truth is not None:
                 truth.stop()
             emu.stop()
@@ -869,6 +981,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         zenoh=zconf,
         clock_offset_ns=round(args.clock_offset_ms * 1e6),
         release_estop=args.release_estop,
+        log_path=args.log,
     )
 
     # A signal only sets the event: the loop sees it within one period and the agent's
@@ -940,7 +1053,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, on_term)
     try:
         summary = run_demo(
-            cfg, run_dir=run_dir, duration_s=args.duration, seed=args.seed, source=source
+            cfg, run_dir=run_dir, duration_s=args.duration, seed=args.seed, source=source,
+            record=not args.no_record,
         )
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -49,17 +49,41 @@ class OffsetEstimate:
 
 
 class OffsetFilter:
-    """The offset of the minimum-delay sample among the last ``window`` ones."""
+    """The offset of the minimum-delay sample among the last ``window`` ones.
+
+    A step of the peer's clock (it restarted on another clock, or its clock was set) is
+    told from noise by the error bound of a sample: the true offset lies within one
+    one-way delay of each sample's offset (half the round trip), so a sample whose
+    interval does not meet the current estimate's (``STEP_TOL_NS`` aside) means the
+    offset itself changed. The older samples are then dropped, or the filter would keep
+    the old offset until they leave the window."""
+
+    STEP_TOL_NS = 2_000_000
 
     def __init__(self, window: int = 8) -> None:
         if window < 1:
             raise ValueError(f"window must be >= 1, got {window}")
         self._samples: deque[tuple[float, float]] = deque(maxlen=window)
         self.total = 0
+        self.steps = 0
 
-    def add(self, delay_ns: float, offset_ns: float) -> None:
+    def add(self, delay_ns: float, offset_ns: float) -> bool:
+        """Add a sample; True if it showed a step of the offset (and restarted the
+        window)."""
+        step = False
+        if self._samples:
+            d, o = min(self._samples)
+            if abs(offset_ns - o) > d + delay_ns + self.STEP_TOL_NS:
+                self._samples.clear()
+                self.steps += 1
+                step = True
         self._samples.append((delay_ns, offset_ns))
         self.total += 1
+        return step
+
+    def clear(self) -> None:
+        self._samples.clear()
+        self.total = 0
 
     def estimate(self) -> OffsetEstimate | None:
         if not self._samples:
@@ -124,6 +148,22 @@ class ClockSync:
     def offset_ns(self, peer: str) -> int | None:
         return self._offsets.get(peer)
 
+    def forget(self, peer: str) -> None:
+        """Drop what is known of ``peer`` (its agent went: the next one may run on
+        another clock); its offset is unknown until the next exchanges, which come at
+        the warm-up pace."""
+        with self._lock:
+            f = self._filters.get(peer)
+            if f is not None:
+                f.clear()
+            self._offsets = {k: v for k, v in self._offsets.items() if k != peer}
+
+    def steps(self, peer: str) -> int:
+        """How many steps of ``peer``'s clock the exchanges have shown."""
+        with self._lock:
+            f = self._filters.get(peer)
+            return 0 if f is None else f.steps
+
     def poll_once(self) -> None:
         """One ping to every peer, one after the other (for tests and tools)."""
         for peer in self.peers:
@@ -142,7 +182,8 @@ class ClockSync:
                 self.failures[peer] += 1
             else:
                 f = self._filters[peer]
-                f.add(*got)
+                if f.add(*got):
+                    log.warning("clock of %s stepped: offset now %.1f ms", peer, got[1] / 1e6)
                 est = f.estimate()
                 assert est is not None
                 self._offsets = {**self._offsets, peer: est.offset_ns}

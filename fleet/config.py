@@ -10,7 +10,9 @@ A ``fleet.toml`` has one required part, the robots, and optional sections::
     [[links]]               one table per directed link: from, to, weight, delay (s),
                             both_ways = true adds the reverse link
     [uwb]                   anchors = [{id, pos = [x, y, z]}, ...]  (at least 3)
-    [zenoh]                 mode, connect, listen
+    [zenoh]                 mode, connect, listen; security = "none" | "tls" | "usrpwd"
+                            with its files (ca, cert, key / password_file, dictionary),
+                            acl, operators, routers (fleet.acl, docs/security.md)
 
 A section left out takes its defaults, so a file with only ``[[robots]]`` and
 ``[[links]]`` is complete. ``/work/shared/DESIGN.md`` ("fleet.toml") shows every key.
@@ -33,12 +35,13 @@ import difflib
 import math
 import os
 import re
+import string
 import tomllib
 import types
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Any, Final, Literal, Self
 
 from pydantic import (
     AllowInfNan,
@@ -301,14 +304,90 @@ class UwbSection(BaseModel):
         return value
 
 
+Security = Literal["none", "tls", "usrpwd"]
+"""``[zenoh] security``: how a session proves who it is (see :class:`ZenohSection`)."""
+
+IDENTITY_PLACEHOLDER = "{id}"
+_PATH_KEYS: Final = ("ca", "cert", "key", "password_file", "dictionary")
+_KEYS_OF: Final[dict[str, tuple[str, ...]]] = {
+    "tls": ("ca", "cert", "key"),
+    "usrpwd": ("password_file", "dictionary"),
+}
+_EXAMPLE: Final = {
+    "ca": '"certs/ca.pem"',
+    "cert": '"certs/{id}.pem"',
+    "key": '"certs/{id}.key"',
+    "password_file": '"secrets/{id}.pw"',
+}
+_ENCRYPTED_PROTOCOLS: Final = ("tls", "quic")
+
+
+def _check_path_pattern(value: str) -> str:
+    """A file path in which ``{id}`` stands for the session's identity (a robot id, an
+    operator's or router's name), so that one fleet.toml serves every robot."""
+    if not value.strip():
+        raise _fail('must not be empty; give a file path, e.g. "certs/{id}.pem"')
+    if "\0" in value:
+        raise _fail(f"{_show(value)} contains a NUL character; give a file path")
+    try:
+        fields = [f for _, f, _, _ in string.Formatter().parse(value) if f is not None]
+        bad = [f for f in fields if f != "id"]
+        value.format(id="x")
+    except (ValueError, IndexError, KeyError):
+        bad = ["?"]
+    if bad:
+        raise _fail(
+            f"{_show(value)} has a placeholder other than {IDENTITY_PLACEHOLDER}; "
+            "write {id} for the robot id (or operator name), and {{ }} for literal braces"
+        )
+    return value
+
+
 class ZenohSection(BaseModel):
-    """``[zenoh]``: how agents and tools join; empty lists mean the embedded defaults."""
+    """``[zenoh]``: how agents and tools join; empty lists mean the embedded defaults.
+
+    ``security`` says how a session proves who it is, and so what Zenoh's access
+    control (``acl``) can tell apart:
+
+    - ``"none"`` (the default): anyone who reaches an endpoint joins. The agents' own
+      checks (a State's id must be the robot its key names, fleet ids only, seq order)
+      are all that stands between a stranger and the controllers.
+    - ``"tls"``: TLS with mutual authentication. Every session presents the certificate
+      ``cert`` with its key ``key`` and accepts only peers whose certificate the fleet
+      CA ``ca`` signed (``fleet certs``); every endpoint must be ``tls/`` (or
+      ``quic/``), and other protocols are refused, so nothing of the fleet travels in
+      clear. The certificate's common name is the identity the ACL matches.
+    - ``"usrpwd"``: Zenoh's user/password authentication, without PKI. A session logs
+      in as its identity with the password in ``password_file``; a session that
+      accepts connections checks them against ``dictionary`` (``user:password``
+      lines) and refuses everyone without one. Only the accepting side learns who
+      connected, and the traffic is not encrypted.
+
+    ``ca``, ``cert``, ``key``, ``password_file`` and ``dictionary`` are paths, relative
+    ones to the working directory, in which ``{id}`` stands for the session's identity
+    (``cert = "certs/{id}.pem"``), so one fleet.toml serves every robot.
+
+    ``acl = true`` puts every session (every router, under ``usrpwd``) under the access
+    control that :mod:`fleet.acl` generates from the robots and links. ``operators``
+    are the identities of tools that survey and record (the first is the identity a
+    tool's session uses unless given one); ``routers`` those trusted to relay
+    everything under the prefix (the first is a router session's identity).
+    """
 
     model_config = _MODEL_CONFIG
 
     mode: Literal["peer", "client", "router"] = "peer"
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
+    security: Security = "none"
+    ca: str | None = None
+    cert: str | None = None
+    key: str | None = None
+    password_file: str | None = None
+    dictionary: str | None = None
+    acl: Annotated[bool, Strict()] = False
+    operators: tuple[str, ...] = ()
+    routers: tuple[str, ...] = ()
 
     @field_validator("connect", "listen")
     @classmethod
@@ -321,6 +400,72 @@ class ZenohSection(BaseModel):
                     i,
                 )
         return value
+
+    @field_validator(*_PATH_KEYS)
+    @classmethod
+    def _path_ok(cls, value: str | None) -> str | None:
+        return None if value is None else _check_path_pattern(value)
+
+    @field_validator("operators", "routers")
+    @classmethod
+    def _names_ok(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        first: dict[str, int] = {}
+        for i, name in enumerate(value):
+            try:
+                _check_id(name, "identity")
+            except PydanticCustomError as err:
+                raise _fail(str(err), i) from None
+            if name in first:
+                raise _fail(f"{name!r} is listed twice (also [{first[name]}]); list it once", i)
+            first[name] = i
+        return value
+
+    @model_validator(mode="after")
+    def _security_consistent(self) -> Self:
+        given = self.model_fields_set
+        wanted = _KEYS_OF.get(self.security, ())
+        for name in _PATH_KEYS:
+            if name in given and getattr(self, name) is not None and name not in wanted:
+                owner = next(m for m, keys in _KEYS_OF.items() if name in keys)
+                raise _fail(
+                    f"{name} is for security = {owner!r}, but security is "
+                    f"{self.security!r}, so it would be ignored; set security = {owner!r} "
+                    f"or remove {name}",
+                    name,
+                )
+        for name in wanted:
+            if name != "dictionary" and getattr(self, name) is None:
+                raise _fail(
+                    f"security = {self.security!r} needs {name}; add {name} = "
+                    f"{_EXAMPLE[name]}",
+                    name,
+                )
+        if self.security == "tls":
+            for where in ("connect", "listen"):
+                for i, endpoint in enumerate(getattr(self, where)):
+                    proto = endpoint.split("/", 1)[0]
+                    if proto not in _ENCRYPTED_PROTOCOLS:
+                        raise _fail(
+                            f"{endpoint!r} is not encrypted, and security = 'tls' refuses "
+                            f"every other protocol; write 'tls/{endpoint.split('/', 1)[1]}'",
+                            where,
+                            i,
+                        )
+        if self.acl and self.security == "none":
+            raise _fail(
+                "acl = true needs identities Zenoh has checked; set security = 'tls' "
+                "(or 'usrpwd'), or remove acl",
+                "acl",
+            )
+        both = set(self.operators) & set(self.routers)
+        if both:
+            name = sorted(both)[0]
+            raise _fail(
+                f"{name!r} is both an operator and a router; give each identity one role",
+                "routers",
+                self.routers.index(name),
+            )
+        return self
 
 
 class SafetySection(BaseModel):
@@ -840,6 +985,17 @@ def to_toml(cfg: FleetConfig) -> str:
         f"mode = {_toml_str(z.mode)}",
         f"connect = {_toml_strs(z.connect)}",
         f"listen = {_toml_strs(z.listen)}",
+        f"security = {_toml_str(z.security)}",
+    ]
+    lines += [
+        f"{name} = {_toml_str(value)}"
+        for name in _PATH_KEYS
+        if (value := getattr(z, name)) is not None
+    ]
+    lines += [
+        f"acl = {'true' if z.acl else 'false'}",
+        f"operators = {_toml_strs(z.operators)}",
+        f"routers = {_toml_strs(z.routers)}",
     ]
     sf = cfg.safety
     lines += ["", "[safety]"]

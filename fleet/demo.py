@@ -7,7 +7,9 @@ liveliness token, writes ``endpoints.json``, then runs for ``duration_s`` showin
 robot's estimated position, hold state and link ages. At the end (or on Ctrl-C) it
 stops every process and judges the run on the emulator's ground truth
 (:mod:`fleet.formation`), writes ``summary.json`` and ``plot.png`` into the run
-directory and returns the summary (DESIGN.md "demo" keys, and more).
+directory and returns the summary (DESIGN.md "demo" keys, and more). By default the run
+is recorded: ``fleet record`` into ``run.mcap``, each agent's ticks into
+``agents/<id>.mcap``, both named in the summary.
 
 The model check: the same config is simulated (:mod:`fleet.simulate`, the digital
 controller at ``rate_hz``, zeta = 1) from the robots' true positions when they started
@@ -206,8 +208,12 @@ def run_demo(
     agent_args: tuple[str, ...] = (),
     extra_agent_args: dict[str, tuple[str, ...]] | None = None,
     on_ready: Callable[[LocalFleet], None] | None = None,
+    record: bool = True,
 ) -> dict[str, Any]:
     """Run the demo (module doc) and return its summary; raises FleetError on failure.
+
+    ``record``: ``fleet record`` into ``run.mcap`` and every agent's tick log into
+    ``agents/<id>.mcap`` (:class:`~fleet.launch.LocalFleet`).
 
     ``on_ready`` is called once every agent is alive (tests use it to act on the run).
     Ctrl-C ends the run early: the summary then has ``"interrupted": true``.
@@ -225,6 +231,7 @@ def run_demo(
         agent_args=agent_args,
         extra_agent_args=extra_agent_args or {},
         progress=progress,
+        record=record,
     )
     obs = DemoObserver(cfg)
     interrupted = False
@@ -253,7 +260,7 @@ def run_demo(
             ) if live_ok else _NoLive() as live:
                 next_log = started_at + _LOG_EVERY_S
                 while (ran_s := time.monotonic() - started_at) < duration_s:
-                    dead = [n for n in fleet.dead() if n.startswith("agent-")]
+                    dead = [n for n in fleet.dead() if n.startswith("agent-") or n == "record"]
                     if dead:
                         name = dead[0]
                         raise FleetError(
@@ -392,7 +399,10 @@ def _finish(
         "velocity_spread_mps": _round(summ.velocity_spread_mps),
         "time_to_converge_s": _round(summ.time_to_converge_s, 2),
         "initial_formation_error_m": _round(summ.initial_error_m),
-        "mcap": None,  # the recorder is not built yet
+        "mcap": str(fleet.mcap_path) if fleet.record else None,
+        "agent_logs": {r: str(fleet.agent_log(r)) for r in cfg.robot_ids} if fleet.record
+        else None,
+        "recording": _recording(fleet) if fleet.record else None,
         "plot": str(plot_path),
         "run_dir": str(fleet.run_dir),
         "duration_s": round(ran_s, 2),
@@ -407,6 +417,25 @@ def _finish(
     (fleet.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     _print_summary(summary, err)
     return summary
+
+
+def _recording(fleet: LocalFleet) -> dict[str, Any] | None:
+    """The recorder's own account of the run (its ``recorder`` metadata) and each
+    agent log's ticks and drops; None where a file has no summary."""
+    from fleet.mcap_read import summary_of
+
+    got = summary_of(fleet.mcap_path)
+    rec = None if got is None else got[1].get("recorder")
+    logs = {}
+    for rid in fleet.cfg.robot_ids:
+        entry = summary_of(fleet.agent_log(rid))
+        logs[rid] = None if entry is None else entry[1].get("agent_log")
+    return {
+        "messages": None if rec is None else rec.get("received"),
+        "drops": None if rec is None else rec.get("drops"),
+        "undecoded": None if rec is None else rec.get("undecoded"),
+        "agent_logs": logs,
+    }
 
 
 def _verdict_for(
@@ -467,6 +496,15 @@ def _print_summary(summary: dict[str, Any], err: Console) -> None:
             "verdict for the measured ages: "
             + ("[green]stable[/]" if v.get("stable") else "[red]not stable[/]")
             + ("" if margin is None else f", every age may grow x{margin:.2f}"),
+            highlight=False,
+        )
+    rec = summary.get("recording")
+    if summary.get("mcap"):
+        drops = None if rec is None else rec.get("drops")
+        err.print(
+            f"recording: {summary['mcap']} ({'?' if rec is None else rec.get('messages')} "
+            f"messages, {'?' if drops is None else drops} dropped); agent logs in "
+            f"{Path(summary['mcap']).parent / 'agents'}",
             highlight=False,
         )
     err.print(f"plot: {summary['plot']}   run: {summary['run_dir']}", highlight=False)

@@ -6,6 +6,8 @@ start. Its processes, all writing their logs into the run directory::
     fleet emulate --truth truth.jsonl --devices-json devices.json   (boards and tags)
     python -m sim_hw.netem_serve --spec netem_spec.json --ready netem.json
     fleet agent --robot <id> -l tcp/127.0.0.1:<own port> -e <proxy or peer> ...   (x N)
+    fleet record -o run.mcap -e <every agent>      (with record=True; the agents then
+                                                    also log to agents/<id>.mcap)
 
 Zenoh wiring (DESIGN.md pitfalls): every agent listens on its own free loopback port;
 multicast and gossip scouting are off so that no agent learns another's real endpoint,
@@ -24,7 +26,8 @@ the offset estimate and make the controller's matched self-delay wrong by as muc
 
 Clean shutdown (:meth:`LocalFleet.stop`, also on any failure during start): the agents
 get SIGINT (they e-stop their boards and close), then the emulator (it removes its
-ptys), then netem, each waited for and killed if it does not go. Every child also gets
+ptys), then netem and the recorder (which so hears the agents to their end), each
+waited for and killed if it does not go. Every child also gets
 SIGTERM from the kernel if this process dies first (``PR_SET_PDEATHSIG``), so not even
 a ``kill -9`` of the demo leaves processes behind.
 """
@@ -122,6 +125,7 @@ class _Child:
     proc: subprocess.Popen[bytes]
     log_path: Path
     log_file: IO[bytes]
+    cmd: list[str]
 
 
 @dataclass
@@ -129,6 +133,8 @@ class LocalFleet:
     """The processes of one local run in ``run_dir`` (created if missing).
 
     ``agent_args`` adds flags to every ``fleet agent``; ``extra_agent_args`` per robot.
+    ``record``: run ``fleet record`` into ``run.mcap`` and give every agent
+    ``--log agents/<id>.mcap``.
     """
 
     cfg: FleetConfig
@@ -137,17 +143,22 @@ class LocalFleet:
     agent_args: Sequence[str] = ()
     extra_agent_args: Mapping[str, Sequence[str]] = field(default_factory=dict)
     progress: Callable[[str], None] = lambda message: None
+    record: bool = False
 
     def __post_init__(self) -> None:
         self.run_dir = Path(self.run_dir)
         self.config_path = self.run_dir / "fleet.toml"
         self.devices_path = self.run_dir / "devices.json"
+        # the emulator's fault hooks (python -m sim_hw.emulator_control --control-file)
+        self.emulator_control_path = self.run_dir / "emulator_control.json"
         self.truth_path = self.run_dir / "truth.jsonl"
         self.netem_spec_path = self.run_dir / "netem_spec.json"
         self.netem_path = self.run_dir / "netem.json"
         self.zenoh_path = self.run_dir / "zenoh.json5"
         self.endpoints_path = self.run_dir / "endpoints.json"
         self.log_dir = self.run_dir / "logs"
+        self.mcap_path = self.run_dir / "run.mcap"
+        self.agent_log_dir = self.run_dir / "agents"
         self.links = plan_links(self.cfg)
         self.ports: dict[str, int] = {}
         self.connect: dict[str, list[str]] = {}
@@ -171,7 +182,8 @@ class LocalFleet:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.log_dir.mkdir(exist_ok=True)
         # A reused run directory: files of the last run must not pass for this one's.
-        for stale in (self.devices_path, self.netem_path, self.endpoints_path, self.truth_path):
+        for stale in (self.devices_path, self.netem_path, self.endpoints_path, self.truth_path,
+                      self.mcap_path, *self.agent_log_dir.glob("*.mcap")):
             stale.unlink(missing_ok=True)
         self.config_path.write_text(to_toml(self.cfg), encoding="utf-8")
         self.zenoh_path.write_text(json.dumps(_ZENOH_FILE, indent=2) + "\n", encoding="utf-8")
@@ -188,6 +200,8 @@ class LocalFleet:
                 str(self.truth_path),
                 "--seed",
                 str(self.seed),
+                "--control-file",
+                str(self.emulator_control_path),
             ),
         )
         self.ports = {rid: free_port() for rid in self.cfg.robot_ids}
@@ -246,14 +260,30 @@ class LocalFleet:
                 *self.agent_args,
                 *self.extra_agent_args.get(rid, ()),
             ]
+            if self.record:
+                args += ["--log", str(self.agent_log(rid))]
             for endpoint in self.connect[rid]:
                 args += ["-e", endpoint]
             self._agents[rid] = self._spawn(f"agent-{rid}", _fleet_cmd(*args))
+        if self.record:
+            self.progress(f"recording into {self.mcap_path}")
+            args = [
+                "record", "--config", str(self.config_path), "-o", str(self.mcap_path),
+                "--keep-existing", "-c", str(self.zenoh_path), "-l", f"tcp/{LOCALHOST}:0",
+                "--no-multicast-scouting", "--no-gossip-scouting",
+            ]
+            for rid in self.cfg.robot_ids:
+                args += ["-e", self.endpoint(rid)]
+            self._spawn("record", _fleet_cmd(*args))
 
     @property
     def started(self) -> bool:
         """Whether any child was started."""
         return bool(self._children)
+
+    def agent_log(self, robot_id: str) -> Path:
+        """Where robot ``robot_id``'s agent logs its ticks (with ``record``)."""
+        return self.agent_log_dir / f"{robot_id}.mcap"
 
     def endpoint(self, robot_id: str) -> str:
         """The Zenoh endpoint robot ``robot_id``'s agent listens on."""
@@ -315,11 +345,50 @@ class LocalFleet:
     def pids(self) -> list[int]:
         return [c.proc.pid for c in self._children]
 
+    def names(self) -> list[str]:
+        """The children's names: ``emulate``, ``netem``, ``agent-<id>``, ``record``."""
+        return [c.name for c in self._children]
+
+    def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = _STOP_TIMEOUT_S,
+             ) -> int | None:
+        """Send ``sig`` to child ``name`` (a fault: SIGKILL by default) and wait for it
+        to exit; its exit status (negative: the signal), None if it did not exit."""
+        c = self._child(name)
+        with contextlib.suppress(ProcessLookupError):
+            c.proc.send_signal(sig)
+        try:
+            return c.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def restart(self, name: str, extra_args: Sequence[str] = ()) -> None:
+        """Start child ``name`` again with its command line (plus ``extra_args``), as a
+        supervisor would after a crash; it must have exited. Its log goes on in the same
+        file. Call it from a thread that lives as long as the fleet (the main thread):
+        the child's ``PR_SET_PDEATHSIG`` fires when the *thread* that started it ends."""
+        c = self._child(name)
+        if c.proc.poll() is None:
+            raise FleetError(f"{name} is still running; kill it first")
+        c.log_file.close()
+        self._children.remove(c)
+        child = self._spawn(name, [*c.cmd, *extra_args], append=True)
+        if name.startswith("agent-"):
+            self._agents[name[len("agent-"):]] = child
+
+    def pid(self, name: str) -> int:
+        return self._child(name).proc.pid
+
+    def _child(self, name: str) -> _Child:
+        for c in self._children:
+            if c.name == name:
+                return c
+        raise FleetError(f"no process {name!r} in this fleet; there are {', '.join(self.names())}")
+
     # -- helpers -----------------------------------------------------------------------
 
-    def _spawn(self, name: str, cmd: list[str]) -> _Child:
+    def _spawn(self, name: str, cmd: list[str], *, append: bool = False) -> _Child:
         log_path = self.log_dir / f"{name}.log"
-        log_file = open(log_path, "wb")  # noqa: SIM115  # closed in stop()
+        log_file = open(log_path, "ab" if append else "wb")  # noqa: SIM115  # closed in stop()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(
             cmd,
@@ -332,7 +401,7 @@ class LocalFleet:
             start_new_session=True,
             preexec_fn=die_with_parent,  # only a prctl call, no locks taken
         )
-        child = _Child(name, proc, log_path, log_file)
+        child = _Child(name, proc, log_path, log_file, cmd)
         self._children.append(child)
         return child
 

@@ -182,7 +182,10 @@ def test_three_agents_converge_to_formation() -> None:
 
 
 @pytest.mark.timeout(60)
-def test_stale_neighbour_stops_the_robot() -> None:
+def test_a_neighbour_that_stops_stops_the_robot() -> None:
+    """r1's agent stops: its liveliness token goes, and r2 holds at once on that (before
+    the stale limit would); a neighbour whose States stop while its session lives is
+    held on as stale (tests/test_demo.py cuts a link for that)."""
     robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
     with _fleet(robots) as fleet:
         r2 = fleet.agents["r2"]
@@ -194,10 +197,11 @@ def test_stale_neighbour_stops_the_robot() -> None:
         assert _wait(lambda: r2.stats.stopped, 2.0)
         assert _wait(lambda: np.max(np.abs(fleet.emu.world.wheel_setpoints(1))) == 0.0, 1.0)
         took = time.monotonic() - t_stop
-        assert r2.stats.stop_reason == "neighbour_stale:r1"
-        assert r2.stats.reasons.get("neighbour_stale") == 1
+        assert r2.stats.stop_reason == "neighbour_gone:r1"
+        assert r2.stats.reasons.get("neighbour_gone") == 1
+        assert r2.liveliness_lost == {"r1": 1}
         print(f"r2 stopped {took:.2f} s after r1's agent was told to stop")
-        assert took < 1.5  # stale limit 0.5 s + r1's shutdown
+        assert took < 1.5  # r1's shutdown, then its token's undeclaration
 
 
 def _hostile_payloads(prefix: str) -> list[tuple[str, bytes, str]]:
@@ -320,28 +324,30 @@ def test_lost_motor_board_or_uwb_tag_holds_the_robot_until_it_returns() -> None:
 
 @pytest.mark.timeout(60)
 def test_an_unhandled_error_engages_the_estop(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A bug in the loop (here: the controller raises) ends the run with the board's
-    e-stop engaged, and the error reaches the caller."""
-    from fleet.controller import ConsensusController
+    """A bug in the loop (here: r1's controller raises) ends the run with the board's
+    e-stop engaged, and the error reaches the caller; r2 holds on r1's going."""
+    from fleet.control_step import ControlCore
 
     robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
     with _fleet(robots) as fleet:
-        r1 = fleet.agents["r1"]
+        r1, r2 = fleet.agents["r1"], fleet.agents["r2"]
         assert _wait(lambda: not r1.stats.stopped, 15.0)
         assert not fleet.emu.boards["r1"].estopped
+        original = ControlCore.tick
 
-        def broken(*args: object, **kwargs: object) -> None:
-            raise RuntimeError("controller bug")
+        def broken(self: ControlCore, inp: object) -> object:
+            if self.robot_id == "r1":
+                raise RuntimeError("controller bug")
+            return original(self, inp)  # type: ignore[arg-type]
 
-        monkeypatch.setattr(ConsensusController, "step", broken)
+        monkeypatch.setattr(ControlCore, "tick", broken)
         assert _wait(lambda: "r1" in fleet.errors, 5.0)
         assert _wait(lambda: fleet.emu.boards["r1"].estopped, 2.0)
         assert r1.stats.estop_engaged
         assert np.max(np.abs(fleet.emu.world.wheel_setpoints(0))) == 0.0
-        # r2 runs the same class and crashes too; the fixture's check that no agent
-        # raised is for the other tests
-        assert _wait(lambda: set(fleet.errors) == {"r1", "r2"}, 5.0)
-        assert all(isinstance(e, RuntimeError) for e in fleet.errors.values())
+        assert isinstance(fleet.errors["r1"], RuntimeError)
+        assert _wait(lambda: r2.stats.stop_reason == "neighbour_gone:r1", 5.0)
+        assert "r2" not in fleet.errors
         monkeypatch.undo()
         fleet.errors.clear()
         fleet.stop("r1")

@@ -253,3 +253,32 @@ def test_no_peers_no_thread() -> None:
     cs = ClockSync(lambda peer, timeout_s: None, [])
     assert started_threads(cs) == []
     cs.stop()  # harmless
+
+
+def test_a_step_of_the_peers_clock_restarts_the_filter_at_once() -> None:
+    """Noise within the samples' delay bounds is filtered; a jump beyond them is taken at
+    the next sample, not after the old minimum-delay sample leaves the window."""
+    f = OffsetFilter(window=8)
+    f.add(1e6, 10e6)  # best sample: offset 10 ms, within 1 ms
+    f.add(3e6, 12e6)  # within its 3 ms bound: noise, kept
+    assert not f.steps
+    est = f.estimate()
+    assert est is not None and est.offset_ns == 10_000_000
+    assert f.add(2e6, 5_010e6)  # +5 s: outside 1 + 2 + 2 ms
+    est = f.estimate()
+    assert est is not None and est.offset_ns == 5_010_000_000 and f.steps == 1
+    assert f.add(1e6, 10e6)  # and back
+    est = f.estimate()
+    assert est is not None and est.offset_ns == 10_000_000 and f.steps == 2
+
+
+def test_forget_drops_a_peers_offset_until_the_next_exchange() -> None:
+    answers = iter([(1e6, 7e6), (1e6, -3_000e6)])
+    sync = ClockSync(lambda peer, timeout: next(answers), ["r2"])
+    sync.poll_once()
+    assert sync.offset_ns("r2") == 7_000_000
+    sync.forget("r2")
+    assert sync.offset_ns("r2") is None
+    sync.poll_once()
+    assert sync.offset_ns("r2") == -3_000_000_000
+    assert sync.steps("r2") == 0  # forgotten, so the new clock is not a step

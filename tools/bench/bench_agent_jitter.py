@@ -61,6 +61,7 @@ import _agentbench_common as c
 
 HERE = Path(__file__).resolve().parent
 BARE_WORKER = HERE / "_agentbench_bare.py"
+MULTI_WORKER = HERE / "_agentbench_multi.py"
 TARGET_AGENT_P99_MS = 1.0  # 16 agents at 100 Hz
 TARGET_BARE_P99_MS = 0.1  # 32 bare processes at 100 Hz
 START_BUDGET_S = 180.0  # all N processes of a row must be up within this
@@ -143,7 +144,37 @@ def _measure(
     return cpu, reset_ns, time.time_ns()
 
 
-def run_agents(n: int, rate: float, duration_s: float, settle_s: float) -> dict[str, Any]:
+def _spawn_groups(
+    group: c.ProcGroup, cfg_path: Path, ids: list[str], devices: dict[str, dict[str, str]],
+    per_process: int, lifetime_s: float, start_timeout_s: float,
+) -> tuple[list[c.Proc], list[int]]:
+    """``--per-process K``: the N agents in ceil(N/K) worker processes of K agents each
+    (tools/bench/_agentbench_multi.py), each agent listening on its own port and
+    connected to every agent started before it, as _spawn_chain wires them."""
+    ports: list[int] = []
+    procs: list[c.Proc] = []
+    for g in range(0, len(ids), per_process):
+        spec = []
+        mine: list[int] = []
+        for rid in ids[g:g + per_process]:
+            port = c.free_port()
+            spec.append({"robot": rid, "motor": devices[rid]["motor"],
+                         "uwb": devices[rid]["uwb"], "listen": c.endpoint(port),
+                         "connect": [c.endpoint(q) for q in ports + mine]})
+            mine.append(port)
+        argv = [sys.executable, str(MULTI_WORKER), "--config", str(cfg_path),
+                "--spec", json.dumps(spec), "--duration", f"{lifetime_s:g}"]
+        proc = group.spawn(f"w{g // per_process + 1}", argv, stdout=True)
+        for port in mine:
+            c.wait_listening(port, proc.popen, start_timeout_s)
+        ports += mine
+        procs.append(proc)
+    return procs, ports
+
+
+def run_agents(
+    n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1
+) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
     cfg_path = workdir / "fleet.toml"
@@ -159,7 +190,12 @@ def run_agents(n: int, rate: float, duration_s: float, settle_s: float) -> dict[
             return c.agent_argv(cfg_path, ids[i], devices, port, lifetime)
 
         t0 = time.monotonic()
-        procs, ports, restarts = _spawn_chain(group, n, argv_for, 60.0)
+        if per_process == 1:
+            procs, ports, restarts = _spawn_chain(group, n, argv_for, 60.0)
+        else:
+            restarts = 0
+            procs, ports = _spawn_groups(group, cfg_path, ids, devices, per_process,
+                                         lifetime, 60.0 + 10.0 * per_process)
         c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
@@ -192,11 +228,13 @@ def run_agents(n: int, rate: float, duration_s: float, settle_s: float) -> dict[
         for r in fresh
     ]
     return {
-        "kind": "agents",
+        "kind": "agents" if per_process == 1 else f"agents/{per_process}",
+        "agents_per_process": per_process,
         "robots": n,
         "rate_hz": rate,
         "duration_s": duration_s,
         "summary": {**_summary(per), "processes": n},
+        "worker_processes": len(procs),
         "restarts": restarts,
         "exited_early": exited,
         "driving_at_start": driving0,
@@ -281,9 +319,9 @@ def render(rows: list[dict[str, Any]]) -> bool:
             continue
         s, cpu = r["summary"], r["cpu"]
         over = f"{s['overruns']}/{s['loops']}"
-        emu = f"{cpu['emulator_cores']:.2f}" if r["kind"] == "agents" else "—"
+        emu = f"{cpu['emulator_cores']:.2f}" if r["kind"].startswith("agents") else "—"
         note = ""
-        if r["kind"] == "agents" and r["driving_at_end"] < r["robots"]:
+        if r["kind"].startswith("agents") and r["driving_at_end"] < r["robots"]:
             note = f"  ({r['driving_at_end']}/{r['robots']} driving at the end)"
         if r.get("exited_early"):
             note += f"  ({r['exited_early']} exited during the window)"
@@ -346,6 +384,11 @@ def main(argv: list[str] | None = None) -> int:
         "nothing crosses the network), every (all three), none",
     )
     p.add_argument("--no-agents", action="store_true", help="only the bare baseline rows")
+    p.add_argument(
+        "--per-process", type=_ints, default=[1], metavar="K,...",
+        help="agents per worker process (comma list; 1: one process per agent, as the "
+        "demo runs them; K > 1: tools/bench/_agentbench_multi.py, K agents on threads)",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
     args = p.parse_args(argv)
@@ -363,13 +406,15 @@ def main(argv: list[str] | None = None) -> int:
                     "every": ["all", "ring", "pub-only"],
                     "none": [],
                 }[args.baseline]
-                kinds = [BARE_KINDS[x] for x in subs] + ([] if args.no_agents else ["agents"])
+                kinds = [BARE_KINDS[x] for x in subs] + (
+                    [] if args.no_agents else [f"agents/{k}" for k in args.per_process])
                 by_kind = {v: k for k, v in BARE_KINDS.items()}
                 for kind in kinds:
                     c.log(f"{kind}, {n} at {rate:g} Hz")
                     try:
-                        if kind == "agents":
-                            rows.append(run_agents(n, rate, args.duration, args.settle))
+                        if kind.startswith("agents/"):
+                            k = int(kind.split("/")[1])
+                            rows.append(run_agents(n, rate, args.duration, args.settle, k))
                         else:
                             rows.append(
                                 run_bare(n, rate, args.duration, args.settle, by_kind[kind])
