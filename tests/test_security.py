@@ -990,3 +990,121 @@ def _no_stray_identity(pki: Pki) -> Iterator[None]:
     before = sorted(p.name for p in pki.ca.iterdir())
     yield
     assert sorted(p.name for p in pki.ca.iterdir()) == before
+
+
+# ------------------------------------------------------------------ agents under TLS
+
+
+@pytest.mark.timeout(90)
+def test_real_agents_drive_a_fleet_under_tls_and_the_acl(tmp_path: Path) -> None:
+    """The whole agent, not just sessions: three `fleet.agent.Agent`s on emulated boards
+    and tags, each a TLS peer with its own certificate and the generated ACL (their
+    States, poses, liveliness, clock-sync pings and diags all pass the rules), form up;
+    an operator session records their States; a session with another CA's "r2"
+    certificate gets nothing."""
+    import numpy as np
+
+    from fleet.agent import Agent
+    from sim_hw.emulator import EmulatedRobot, FleetEmulator
+
+    d = tmp_path / "pki"
+    d.mkdir()
+    init_ca(d)
+    for name in ("r1", "r2", "r3"):
+        issue(d, name)
+    issue(d, "ops", kind="operator")
+    other = tmp_path / "other"
+    other.mkdir()
+    init_ca(other)
+    issue(other, "r2")
+    text = FLEET.replace('id = "r1"', 'id = "r1"\noffset = [0.0, 0.0]\nstart = [1.2, 1.8]')
+    text = text.replace('id = "r2"', 'id = "r2"\noffset = [0.5, 0.0]\nstart = [2.3, 2.0]')
+    text = text.replace('id = "r3"', 'id = "r3"\noffset = [0.25, 0.4]\nstart = [1.6, 2.6]')
+    text = text.replace('[fleet]\nname = "sectest"',
+                        '[fleet]\nname = "sectest"\nrate_hz = 50\n')
+    # r2 uses r1's States too, so that every robot moves
+    text += '[[links]]\nfrom = "r1"\nto = "r2"\n'
+    cfg = parse_config(text + _zenoh_tls_section(d), "tls agents")
+    ends = {rid: _endpoint() for rid in ("r1", "r2", "r3")}
+    emu = FleetEmulator([EmulatedRobot(r.id, r.start) for r in cfg.robots],
+                        [(a.id, a.pos) for a in cfg.uwb.anchors], seed=3)
+    emu.start()
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+    errors: dict[str, BaseException] = {}
+    ops: Bus | None = None
+    stranger: zenoh.Session | None = None
+    try:
+        devices = emu.devices()
+        agents = {}
+        for i, rid in enumerate(("r1", "r2", "r3")):
+            earlier = tuple(ends[r] for r in ("r1", "r2", "r3")[:i])
+            agents[rid] = Agent(cfg, rid, motor_url=devices[rid]["motor"],
+                                uwb_url=devices[rid]["uwb"],
+                                zenoh=_zc(cfg, rid, listen=(ends[rid],), connect=earlier))
+
+        def run(rid: str) -> None:
+            try:
+                agents[rid].run(stop)
+            except BaseException as exc:  # reported below
+                errors[rid] = exc
+
+        for rid in agents:
+            t = threading.Thread(target=run, args=(rid,), name=f"tls agent {rid}")
+            t.start()
+            threads.append(t)
+        got = Inbox()
+        ops = Bus(cfg.key_prefix, None, _zc(cfg, "ops", listen=(_endpoint(),),
+                                           connect=tuple(ends.values()))).open()
+        ops.subscribe_states(got.state, IDS, include_self=True)
+        assert _wait(lambda: all(not a.stats.stopped for a in agents.values()), 30.0), {
+            r: a.stats.stop_reason for r, a in agents.items()}
+
+        def error() -> float:
+            pts = np.array([np.array(emu.world.pose(k)[:2]) - np.array(r.offset)
+                            for k, r in enumerate(cfg.robots)])
+            return float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
+
+        start_error = error()
+        assert _wait(lambda: error() < 0.05, 40.0), error()
+        stranger_cfg = _raw({
+            "mode": "peer",
+            "connect/endpoints": [ends["r1"]],
+            "listen/endpoints": [],
+            "scouting/multicast/enabled": False,
+            "scouting/gossip/enabled": False,
+            "transport/link/tls/root_ca_certificate": str(other / "ca.pem"),
+            "transport/link/tls/connect_private_key": str(other / "r2.key"),
+            "transport/link/tls/connect_certificate": str(other / "r2.pem"),
+            "transport/link/tls/enable_mtls": True,
+        })
+        stranger = zenoh.open(stranger_cfg)
+        heard: list[bytes] = []
+        sub = stranger.declare_subscriber(f"{PREFIX}/**", lambda s: heard.append(b""))
+        time.sleep(1.0)
+        sub.undeclare()
+        assert heard == []
+        counts = {rid: len(got.of(rid)) for rid in ("r1", "r2", "r3")}
+        assert all(n > 50 for n in counts.values()), counts
+        print(f"formation error {start_error:.3f} m -> {error():.4f} m under TLS + ACL; "
+              f"ops received {counts} States")
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(15)
+        _close(ops, stranger)
+        emu.stop()
+    assert errors == {}, errors
+    assert all(not t.is_alive() for t in threads)
+
+
+def _zenoh_tls_section(d: Path) -> str:
+    return f"""
+[zenoh]
+security = "tls"
+ca = "{d}/ca.pem"
+cert = "{d}/{{id}}.pem"
+key = "{d}/{{id}}.key"
+acl = true
+operators = ["ops"]
+"""
