@@ -26,7 +26,7 @@ from fleet import __version__
 from fleet.config import FleetConfig, to_toml
 from fleet.control_step import TickInput, TickOutput
 from fleet.mcap_layout import JSON, agent_topics, json_bytes
-from fleet.mcap_sink import FLUSH_S, McapSink, RecordError, free_split
+from fleet.mcap_sink import FLUSH_S, McapSink, RecordError, free_split, make_parent
 
 __all__ = ["AgentLog", "agent_metadata"]
 
@@ -62,12 +62,7 @@ class AgentLog:
             # the run before, which may be the one that shows why it went down
             self.path = free_split(self.path)
             log.info("agent log: %s exists; logging into %s", path, self.path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise RecordError(
-                f"{self.path}: cannot create its directory: {exc.strerror or exc}"
-            ) from None
+        make_parent(self.path)
         self._sink = McapSink(self.path, metadata={"agent": metadata}, flush_s=flush_s)
         robot = str(metadata["robot"])
         topic_in, topic_out = agent_topics(robot)

@@ -35,6 +35,7 @@ __all__ = [
     "McapSink",
     "RecordError",
     "free_split",
+    "make_parent",
     "metadata_strings",
     "split_path",
 ]
@@ -77,6 +78,14 @@ def free_split(base: Path) -> Path:
     while split_path(base, index).exists():
         index += 1
     return split_path(base, index)
+
+
+def make_parent(path: Path) -> None:
+    """Create ``path``'s directory if missing; :class:`RecordError` if it cannot be."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RecordError(f"{path}: cannot create its directory: {exc.strerror or exc}") from None
 
 
 def _why(exc: OSError) -> str:

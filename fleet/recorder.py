@@ -46,7 +46,14 @@ from fleet.mcap_layout import (
     json_bytes,
     schema_for_key,
 )
-from fleet.mcap_sink import Compression, McapSink, RecordError, free_split, split_path
+from fleet.mcap_sink import (
+    Compression,
+    McapSink,
+    RecordError,
+    free_split,
+    make_parent,
+    split_path,
+)
 from fleet.messages import MAX_MESSAGE_BYTES, robot_of_key
 from fleet.topology import Topology
 
@@ -224,12 +231,7 @@ class Recorder:
     # -- lifecycle ---------------------------------------------------------------------
 
     def start(self) -> Recorder:
-        try:
-            self.output.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise RecordError(
-                f"{self.output}: cannot create its directory: {exc.strerror or exc}"
-            ) from None
+        make_parent(self.output)
         self._open_file()
         try:
             self._session = zenoh.open(self.zconf)

@@ -1090,19 +1090,34 @@ class _Run:
             reader.pump(time.perf_counter() + 0.01)
         return False
 
+    def _linked(self) -> bool:
+        info = self.session.info
+        return bool(list(info.peers_zid()) or list(info.routers_zid()))
+
     def _wait_for_subscribers(self) -> None:
         """Before the clock starts: at least DECLARE_SETTLE_S after the publishers were
         declared, and, with ``wait_for_subscribers_s``, until each has a subscriber."""
         limit = self.rp.wait_for_subscribers_s
+        ready_at = self.declared_at
         if limit > 0 and self.publishers:
             deadline = time.monotonic() + limit
-            while not all(p.matching_status for p in self.publishers.values()):
+            waited = False
+            # matching_status alone is true too early: measured, a peer that had not
+            # even connected yet "matched", and the first 0.2-0.5 s of puts were lost;
+            # so also wait for a connected session (a peer or a router) to send to
+            while not (self._linked() and all(p.matching_status
+                                              for p in self.publishers.values())):
+                waited = True
                 if time.monotonic() >= deadline or self.stop.is_set():
                     log.warning("%s: not every key had a subscriber after %g s; replaying "
                                 "anyway", self.rp.path, limit)
                     break
                 self.stop.wait(0.01)
-        settle = self.declared_at + DECLARE_SETTLE_S - time.monotonic()
+            if waited:
+                # a connection that has just come up: give its declarations the same
+                # settling time as a new publisher's
+                ready_at = time.monotonic()
+        settle = ready_at + DECLARE_SETTLE_S - time.monotonic()
         if settle > 0:
             self.stop.wait(settle)
 

@@ -220,10 +220,16 @@ def test_a_replayed_recording_recorded_again_is_the_same_bytes(
     run_dir, _ = demo_run
     port = free_port()
     again = tmp_path / "again.mcap"
+    # the recorder connects to the replay's port before it listens: retry fast (Zenoh's
+    # default backs off to 4 s between attempts), as the demo's own zenoh.json5 does
+    fast = tmp_path / "zenoh.json5"
+    fast.write_text(json.dumps({"connect": {"retry": {
+        "period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}}}))
     rec = subprocess.Popen(
         [sys.executable, "-m", "fleet.cli", "record", "--config", str(run_dir / "fleet.toml"),
-         "-o", str(again), "-l", "tcp/127.0.0.1:0", "-e", f"tcp/127.0.0.1:{port}",
-         "--no-multicast-scouting", "--no-gossip-scouting", "--exclude-regex", "/alive$"],
+         "-o", str(again), "-c", str(fast), "-l", "tcp/127.0.0.1:0", "-e",
+         f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "--no-gossip-scouting",
+         "--exclude-regex", "/alive$"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
@@ -239,8 +245,9 @@ def test_a_replayed_recording_recorded_again_is_the_same_bytes(
         time.sleep(1.0)
     finally:
         rec.send_signal(signal.SIGINT)
-        rec.communicate(timeout=30)
-    assert rec.returncode == 0
+        _, rec_err = rec.communicate(timeout=30)
+    assert rec.returncode == 0, rec_err
+    print(play.stderr.strip(), "|", rec_err.strip())
     (_, _), original = _read(run_dir / "run.mcap")
     (_, _), replayed = _read(again)
 
