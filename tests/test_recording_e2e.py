@@ -270,3 +270,44 @@ def test_a_replayed_recording_recorded_again_is_the_same_bytes(
           f"{replayed_s:.2f} s; replayer timing error p99 {stats['error_p99_ms']} ms")
     assert stats["messages"] == sum(len(v) for v in want.values())
     assert abs(replayed_s - recorded_s / 10) < 0.2 * recorded_s / 10 + 0.05
+
+
+@pytest.mark.timeout(120)
+def test_fleet_monitor_watches_a_replay_as_if_live(
+    demo_run: tuple[Path, dict[str, Any]], tmp_path: Path,
+) -> None:
+    """`fleet replay --loop` into `fleet monitor --once`: the monitor finds every robot,
+    every link's delay (from the recorded diags) and a verdict, from the replay alone."""
+    from fleet.launch import free_port
+
+    run_dir, _ = demo_run
+    port = free_port()
+    fast = tmp_path / "zenoh.json5"
+    fast.write_text(json.dumps({"connect": {"retry": {
+        "period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}}}))
+    play = subprocess.Popen(
+        [sys.executable, "-m", "fleet.cli", "replay", str(run_dir / "run.mcap"), "--loop",
+         "-r", "2", "-l", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting",
+         "--wait-for-subscribers", "0"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        mon = subprocess.run(
+            [sys.executable, "-m", "fleet.cli", "monitor", "--config",
+             str(run_dir / "fleet.toml"), "-c", str(fast), "-l", "tcp/127.0.0.1:0", "-e",
+             f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "--no-gossip-scouting",
+             "--once", "--json", "--timeout", "40"],
+            capture_output=True, text=True, timeout=90,
+        )
+    finally:
+        play.send_signal(signal.SIGINT)
+        _, play_err = play.communicate(timeout=30)
+    assert mon.returncode in (0, 3), mon.stderr
+    snap = json.loads(mon.stdout)
+    assert set(snap["robots"]) == {"r1", "r2", "r3", "r4"}
+    assert snap["silent"] == [] and snap["unmeasured"] == []
+    taus = {f"{lk['from']}->{lk['to']}": lk["tau_ms"] for lk in snap["links"]}
+    print(f"monitor on the replay: verdict {snap['verdict']}; tau {taus}")
+    for lk in snap["links"]:
+        assert lk["tau_ms"] >= lk["configured_s"] * 1e3 - 5  # the recorded runs' delays
+    assert play.returncode == 0, play_err
