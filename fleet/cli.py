@@ -520,7 +520,15 @@ def _zenoh_from_args(args: argparse.Namespace, cfg: FleetConfig) -> Any:
     try:
         if getattr(args, "endpoints", None):
             agents = _read_endpoints(args.endpoints)
-            return isolated_config(["tcp/127.0.0.1:0"], [*agents, *args.connect])
+            if cfg.zenoh.security == "none":
+                return isolated_config(["tcp/127.0.0.1:0"], [*agents, *args.connect])
+            # a TLS or usrpwd fleet: the same wiring, as the operator identity, on an
+            # endpoint of the fleet's own protocol
+            proto = agents[0].split("/", 1)[0] if agents else "tls"
+            return zenoh_config(
+                cfg.zenoh, listen=(f"{proto}/127.0.0.1:0",), connect=(*agents, *args.connect),
+                multicast_scouting=False, gossip_scouting=False, fleet=cfg,
+            )
         return zenoh_config(
             cfg.zenoh,
             mode=args.mode,

@@ -1086,6 +1086,22 @@ def test_real_agents_drive_a_fleet_under_tls_and_the_acl(tmp_path: Path) -> None
         assert heard == []
         counts = {rid: len(got.of(rid)) for rid in ("r1", "r2", "r3")}
         assert all(n > 50 for n in counts.values()), counts
+        # a tool joins the TLS fleet by its endpoints.json, as the operator
+        toml = tmp_path / "fleet.toml"
+        toml.write_text(to_toml(cfg))
+        endpoints = tmp_path / "endpoints.json"
+        endpoints.write_text(json.dumps({"robots": ends}))
+        import subprocess
+        import sys
+
+        mon = subprocess.run(
+            [sys.executable, "-m", "fleet.cli", "monitor", "--config", str(toml),
+             "--endpoints", str(endpoints), "--once", "--json", "--timeout", "30"],
+            capture_output=True, text=True, timeout=60,
+        )
+        assert mon.returncode in (0, 3), mon.stderr
+        snap = json.loads(mon.stdout)
+        assert set(snap["robots"]) == {"r1", "r2", "r3"} and snap["silent"] == []
         print(f"formation error {start_error:.3f} m -> {error():.4f} m under TLS + ACL; "
               f"ops received {counts} States")
     finally:
