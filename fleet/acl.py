@@ -41,7 +41,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Iterable, Sequence
-from typing import Any, Final, Literal
+from typing import Any, Final, Literal, get_args
 
 from fleet.config import FleetConfig
 from fleet.errors import ConfigError
@@ -68,17 +68,7 @@ Message = Literal[
     "declare_liveliness_subscriber",
     "liveliness_query",
 ]
-MESSAGES: Final[tuple[Message, ...]] = (
-    "put",
-    "delete",
-    "declare_subscriber",
-    "query",
-    "declare_queryable",
-    "reply",
-    "liveliness_token",
-    "declare_liveliness_subscriber",
-    "liveliness_query",
-)
+MESSAGES: Final[tuple[Message, ...]] = get_args(Message)
 """The message kinds the installed Zenoh's ACL knows (its config parser lists them)."""
 INGRESS: Final = "ingress"
 EGRESS: Final = "egress"

@@ -14,11 +14,13 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
-from contextlib import nullcontext
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +41,26 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> Any:  # argparse's signature returns NoReturn
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[threading.Event]:
+    """An event that SIGINT and SIGTERM set, the previous handlers back on exit. A signal
+    only sets it: the command's loop sees it and its own cleanup (wheels zeroed, files
+    finished, sessions closed) runs undisturbed."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    previous: dict[signal.Signals, Any] = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _positive(kind: type[float] | type[int]) -> Callable[[str], Any]:
@@ -699,9 +721,6 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    import signal
-    import threading
-
     from fleet.router import Router
 
     cfg = _load(args)
@@ -709,33 +728,23 @@ def cmd_router(args: argparse.Namespace) -> int:
         cfg, args.listen, args.connect, config_file=args.zenoh_config,
         multicast_scouting=bool(args.multicast_scouting),
     )
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     err = Console(stderr=True)
-    try:
-        with router:
-            info = router.info()
-            err.print(f"fleet router {info.get('zid', '?')}: listening on "
-                      f"{', '.join(router.listen)}", highlight=False)
-            known: list[str] = []
-            deadline = None if args.duration is None else time.monotonic() + args.duration
-            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                now = router.robots()
-                if now != known:
-                    came = sorted(set(now) - set(known))
-                    went = sorted(set(known) - set(now))
-                    err.print(f"fleet router: robots {', '.join(now) or '-'}"
-                              + (f" (+{', '.join(came)})" if came else "")
-                              + (f" (-{', '.join(went)})" if went else ""), highlight=False)
-                    known = now
-                stop.wait(0.5)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with _stop_on_signals() as stop, router:
+        info = router.info()
+        err.print(f"fleet router {info.get('zid', '?')}: listening on "
+                  f"{', '.join(router.listen)}", highlight=False)
+        known: list[str] = []
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            now = router.robots()
+            if now != known:
+                came = sorted(set(now) - set(known))
+                went = sorted(set(known) - set(now))
+                err.print(f"fleet router: robots {', '.join(now) or '-'}"
+                          + (f" (+{', '.join(came)})" if came else "")
+                          + (f" (-{', '.join(went)})" if went else ""), highlight=False)
+                known = now
+            stop.wait(0.5)
     return EXIT_OK
 
 
@@ -955,9 +964,6 @@ def cmd_emulate(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    import signal
-    import threading
-
     import zenoh
 
     from firmware_iface.errors import FirmwareError
@@ -992,24 +998,11 @@ def cmd_agent(args: argparse.Namespace) -> int:
         log_path=args.log,
     )
 
-    # A signal only sets the event: the loop sees it within one period and the agent's
-    # own cleanup (wheels zeroed, devices and session closed) runs undisturbed.
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
-    previous: dict[signal.Signals, Any] = {}
-    try:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, on_signal)
+    with _stop_on_signals() as stop:  # seen by the loop within one period
         try:
             agent.run(stop, duration_s=args.duration)
         except (FirmwareError, zenoh.ZError) as exc:
             raise FleetError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     st = agent.stats
     print(
         f"fleet agent {args.robot}: stopped after {st.loops} loops, {st.overruns} overruns, "

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import signal
 import sys
 import threading
 import time
@@ -27,6 +26,7 @@ from fleet.cli import (
     _load,
     _non_negative,
     _positive,
+    _stop_on_signals,
     _zenoh_from_args,
 )
 from fleet.errors import ConfigError, FleetError
@@ -137,16 +137,6 @@ def add_parsers(sub: Any) -> None:
     rp.set_defaults(func=cmd_replay)
 
 
-def _stop_on_signals() -> tuple[threading.Event, dict[signal.Signals, Any]]:
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    return stop, previous
-
-
 def cmd_record(args: argparse.Namespace) -> int:
     import datetime
 
@@ -180,9 +170,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         max_duration_s=args.max_duration,
     )
     err = Console(stderr=True)
-    stop, previous = _stop_on_signals()
     started = time.monotonic()
-    try:
+    with _stop_on_signals() as stop:
         recorder.start()
         err.print(f"[dim]fleet record:[/] recording {', '.join(recorder.keys)} into {out}",
                   highlight=False)
@@ -203,9 +192,6 @@ def cmd_record(args: argparse.Namespace) -> int:
             if status is not None:
                 status.stop()
         stats = recorder.stop()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     summary = {**stats.as_dict(), "duration_s": round(time.monotonic() - started, 2),
                "per_key": dict(sorted(stats.per_key.items()))}
     err.print(
@@ -316,9 +302,9 @@ def _replay_publish(args: argparse.Namespace) -> int:
         args.file, zconf, rate=args.rate, loop=args.loop, start_offset_s=args.start_offset,
         start_paused=args.start_paused, topics=args.topics, regex=args.regex,
         exclude=args.exclude_regex, wait_for_subscribers_s=args.wait_for_subscribers,
+        info=info,
     )
     err = Console(stderr=True)
-    stop, previous = _stop_on_signals()
     if args.start_paused or sys.stdin.isatty():
         def keys() -> None:
             # Enter toggles pause (ros2 bag play uses the space bar; a line is what a
@@ -336,15 +322,14 @@ def _replay_publish(args: argparse.Namespace) -> int:
             status.update(f"replaying {pos:7.1f} / {total:.1f} s"
                           + (" (paused, Enter to play)" if replayer.paused else ""))
 
-    try:
-        if args.start_paused:
-            err.print("fleet replay: paused; press Enter to play", highlight=False)
-        stats = replayer.run(stop, progress=progress)
-    finally:
-        if status is not None:
-            status.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with _stop_on_signals() as stop:
+        try:
+            if args.start_paused:
+                err.print("fleet replay: paused; press Enter to play", highlight=False)
+            stats = replayer.run(stop, progress=progress)
+        finally:
+            if status is not None:
+                status.stop()
     err.print(
         f"fleet replay: {stats.messages} messages on {len(stats.per_key)} keys in "
         f"{stats.duration_s:.1f} s"

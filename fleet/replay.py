@@ -828,7 +828,8 @@ class Replayer:
     to that long until every publisher has a matching subscriber (Zenoh learns of remote
     subscriptions shortly after the session opens; without the wait the first messages
     may reach nobody). The clock starts :data:`DECLARE_SETTLE_S` after the publishers
-    are declared in any case.
+    are declared in any case. ``info``: the file's :func:`inspect_recording`, if the
+    caller has it already (it is not read again).
     """
 
     def __init__(
@@ -844,6 +845,7 @@ class Replayer:
         regex: str | None = None,
         exclude: str | None = None,
         wait_for_subscribers_s: float = 0.0,
+        info: RecordingInfo | None = None,
     ) -> None:
         if not (isinstance(rate, int | float) and math.isfinite(rate) and rate > 0):
             raise ConfigError("rate", str(rate), "must be a positive number (10 = ten "
@@ -865,7 +867,8 @@ class Replayer:
         self._paused = start_paused
         self._pause_began: float | None = None  # perf_counter when the pause began
         self._paused_total = 0.0
-        self.info = inspect_recording(self.path)
+        # ``info``: the caller's own inspect_recording(path), not read twice
+        self.info = info if info is not None else inspect_recording(self.path)
         self._check_file()
 
     # -- what to replay

@@ -54,8 +54,6 @@ class Router:
         self._session: zenoh.Session | None = None
         self._lock = threading.Lock()
         self.alive: set[str] = set()
-        self.joins = 0
-        self.leaves = 0
         self._declared: list[Any] = []
 
     def start(self) -> Router:
@@ -77,10 +75,8 @@ class Router:
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(found[0])
-                self.joins += 1
             else:
                 self.alive.discard(found[0])
-                self.leaves += 1
 
     def robots(self) -> list[str]:
         with self._lock:

@@ -54,7 +54,7 @@ from sim_hw.jsonl_control import (
     JsonObject,
     RequestError,
     add_target_options,
-    check_keys,
+    command_of,
     read_address_file,
     run_cli,
     short,
@@ -77,7 +77,6 @@ __all__ = [
 CONTROL_FILE_KEY = "emulator_control"
 DEVICES = ("motor", "uwb")
 _DEVICE_COMMANDS = ("unplug", "replug", "freeze", "thaw", "garbage")
-_COMMANDS = ("list", *_DEVICE_COMMANDS)
 _DEVICE_KEYS = frozenset({"cmd", "robot", "device"})
 _KEYS: dict[str, frozenset[str]] = {
     "list": frozenset({"cmd"}),
@@ -111,16 +110,8 @@ class EmulatorControlServer(JsonLinesServer):
         Raises :class:`~sim_hw.jsonl_control.RequestError` for a bad request (nothing
         changed then). Called on the server thread; exposed for in-process callers.
         """
-        if not isinstance(request, dict):
-            raise RequestError(
-                f'request {short(request)} is not a JSON object; send e.g. {{"cmd": "list"}}'
-            )
-        cmd = request.get("cmd")
-        if cmd not in _COMMANDS:
-            what = 'has no "cmd"' if cmd is None else f"has unknown cmd {short(cmd)}"
-            raise RequestError(f"request {what}; use one of {', '.join(_COMMANDS)}")
-        assert isinstance(cmd, str)
-        check_keys(cmd, request, _KEYS[cmd])
+        cmd = command_of(request, _KEYS)
+        assert isinstance(request, dict)
         if cmd == "list":
             return {"robots": self._list()}
         robot, kind, device = self._device(cmd, request.get("robot"), request.get("device"))

@@ -50,6 +50,7 @@ __all__ = [
     "UsageError",
     "add_target_options",
     "check_keys",
+    "command_of",
     "format_address",
     "is_loopback",
     "parse_address",
@@ -93,6 +94,21 @@ def short(value: object, limit: int = 60) -> str:
     except (TypeError, ValueError):
         text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def command_of(request: object, keys: Mapping[str, frozenset[str]]) -> str:
+    """The ``cmd`` of a decoded request, checked: a JSON object whose ``cmd`` is one of
+    ``keys`` and whose other keys that command takes (RequestError, one line, else)."""
+    if not isinstance(request, dict):
+        raise RequestError(
+            f'request {short(request)} is not a JSON object; send e.g. {{"cmd": "list"}}'
+        )
+    cmd = request.get("cmd")
+    if not isinstance(cmd, str) or cmd not in keys:
+        what = 'has no "cmd"' if cmd is None else f"has unknown cmd {short(cmd)}"
+        raise RequestError(f"request {what}; use one of {', '.join(keys)}")
+    check_keys(cmd, request, keys[cmd])
+    return cmd
 
 
 def check_keys(cmd: str, request: Mapping[str, object], allowed: frozenset[str]) -> None:

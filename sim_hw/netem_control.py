@@ -55,7 +55,7 @@ from sim_hw.jsonl_control import (
     RequestError,
     UsageError,
     add_target_options,
-    check_keys,
+    command_of,
     parse_address,
     read_address_file,
     run_cli,
@@ -82,7 +82,6 @@ __all__ = [
 ALL_LINKS = "*"
 CONTROL_FILE_KEY = "netem_control"
 _IMPAIRMENT_FIELDS = tuple(f.name for f in dataclasses.fields(Impairment))
-_COMMANDS = ("list", "set", "cut", "restore")
 _KEYS: dict[str, frozenset[str]] = {
     "list": frozenset({"cmd"}),
     "set": frozenset({"cmd", "link", "forward", "backward"}),
@@ -120,16 +119,8 @@ class ControlServer(JsonLinesServer):
         Raises :class:`RequestError` for a bad request (nothing changed then).
         Called on the server thread; exposed for tests and in-process callers.
         """
-        if not isinstance(request, dict):
-            raise RequestError(
-                f'request {_short(request)} is not a JSON object; send e.g. {{"cmd": "list"}}'
-            )
-        cmd = request.get("cmd")
-        if cmd not in _COMMANDS:
-            what = 'has no "cmd"' if cmd is None else f"has unknown cmd {_short(cmd)}"
-            raise RequestError(f"request {what}; use one of {', '.join(_COMMANDS)}")
-        assert isinstance(cmd, str)
-        check_keys(cmd, request, _KEYS[cmd])
+        cmd = command_of(request, _KEYS)
+        assert isinstance(request, dict)
         if cmd == "list":
             return {"links": {name: _describe(p) for name, p in self._proxies.items()}}
         names = self._links(cmd, request.get("link"))
