@@ -80,6 +80,7 @@ MAX_SAMPLES = 1000
 PING_TIMEOUT_S = 3.0
 """A ping not answered within this is lost (pings are pipelined, so a long timeout costs
 nothing but the survey's end on a link that lost some)."""
+MIN_GAP = 0.8  # of a period: the shortest gap between two pings of one link
 _PING_OVERHEAD = 12  # msgpack bytes of {"t1_ns": int, "pad": b""} around the padding
 
 
@@ -256,7 +257,11 @@ class SurveyResponder:
             with lock:
                 state["sent"] += 1
             self.bus.ping_start(peer, timeout, pad, functools.partial(on_done, measured=measured))
-            self._stop.wait(max(0.0, start + (k + 1) * period - time.monotonic()))
+            sent = time.monotonic()
+            # on the schedule, but never a burst: a send that woke late (45 ms, once in
+            # CI) would otherwise be followed at once by the next, which is already due
+            due = max(start + (k + 1) * period, sent + MIN_GAP * period)
+            self._stop.wait(max(0.0, due - sent))
         with lock:
             state["measuring"] = True
             if state["done"] == state["sent"]:
