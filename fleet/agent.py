@@ -77,7 +77,7 @@ from firmware_iface.motor_messages import EncoderReport
 from firmware_iface.uwb import Reading, UwbPoller, UwbTag
 from fleet.agent_log import AgentLog, agent_metadata
 from fleet.arming import MarginWatch
-from fleet.bus import Bus
+from fleet.bus import Bus, StatePoll
 from fleet.clock_sync import ClockSync, wall_minus_monotonic_ns
 from fleet.config import SIM_DEVICE, FleetConfig
 from fleet.control_step import NO_POSITION, ControlCore, TickInput, TickOutput
@@ -87,6 +87,7 @@ from fleet.errors import FleetError
 from fleet.estimator import PlanarEstimator
 from fleet.kinematics import wheels_to_world_xy
 from fleet.messages import SeqFilter, State
+from fleet.realtime import check_priority, make_thread_normal, make_thread_realtime, thread_policy
 from fleet.safety import Fence
 from fleet.survey import SurveyResponder
 
@@ -98,7 +99,16 @@ WATCHDOG_MS = 250
 UWB_RATE_MAX_HZ = 10.0
 DIAG_PERIOD_S = 1.0
 GUARD_LOG_S = 5.0
-POSE_RATE_HZ = 10.0  # <prefix>/<id>/pose: every robot's position for everyone
+# <prefix>/<id>/pose, every robot's position for everyone (separation, readiness), is
+# dead-reckoned as in distributed simulation: the others extrapolate the last pose with
+# its velocity, and a new one goes out when that extrapolation is off by more than
+# POSE_TOLERANCE_M (at most POSE_RATE_HZ), or POSE_HEARTBEAT_S after the last one
+# anyway (well inside neighbour_stale_s: a robot that says nothing is stale). A fleet
+# holding its formation sends 4 poses a second instead of 10: poses go to everyone, so
+# they are the part of every agent's load that grows with the fleet.
+POSE_RATE_HZ = 10.0
+POSE_TOLERANCE_M = 0.02
+POSE_HEARTBEAT_S = 0.25
 TIMING_WINDOW_S = 60.0
 PROCESSING_WINDOW_S = 10.0
 
@@ -127,6 +137,7 @@ class AgentStats:
     stopped: bool = True  # the wheels are held at zero right now
     stop_reason: str = "starting"
     published: int = 0
+    poses: int = 0  # of them also sent as poses (dead-reckoned, POSE_*)
     uwb_fixes: int = 0  # fixes fused into the estimator
     uwb_rejected: int = 0
     encoder_reports: int = 0
@@ -184,6 +195,7 @@ class Agent:
         clock_offset_ns: int = 0,
         release_estop: bool = False,
         log_path: str | Path | None = None,
+        rt_priority: int = 0,
     ) -> None:
         robots = {r.id: r for r in cfg.robots}
         if robot_id not in robots:
@@ -206,6 +218,8 @@ class Agent:
         except ValueError as exc:
             raise FleetError(f"[safety]: {exc}") from None
         self.release_estop = release_estop
+        self.rt_priority = check_priority(rt_priority)
+        self.scheduling: tuple[str, int] = ("other", 0)  # the loop thread's, once running
         self.log_path = None if log_path is None else Path(log_path)
         self.log: AgentLog | None = None  # open while running, with log_path
         self.period_s = 1.0 / cfg.fleet.rate_hz
@@ -235,6 +249,7 @@ class Agent:
         self._survey: SurveyResponder | None = None
         self._clock_sync: ClockSync | None = None
         self._bus: Bus | None = None
+        self._poses: StatePoll | None = None
         # The fleet clock: the wall clock read once, at start, then carried on by the
         # monotonic clock (module doc, "Clocks").
         self._wall_minus_mono_ns = wall_minus_monotonic_ns(self.wall_ns)
@@ -277,8 +292,13 @@ class Agent:
     # -- other robots' States (Zenoh threads) ----------------------------------------------
 
     def _on_pose(self, state: State) -> None:
+        # Drained once a tick, so this is up to a period after its arrival: the
+        # separation guard's extrapolation (velocity x age) is short by as much, 1 cm at
+        # 0.5 m/s and 50 Hz, against margins of decimetres.
         rx_mono = time.monotonic()
         with self._lock:
+            if self._alive.get(state.id) is False:
+                return  # waited in the ring past its sender's going (see _on_alive)
             if self._check_seq(self._seq_pose, state):
                 self._seen[state.id] = _Seen(state, rx_mono)
 
@@ -379,6 +399,10 @@ class Agent:
         poller: UwbPoller | None = None
         bus: Bus | None = None
         estop = True
+        # First, before any device: a refusal fails cleanly, and every thread started
+        # from here on (serial readers, Zenoh's) is a normal one (SCHED_RESET_ON_FORK).
+        make_thread_realtime(self.rt_priority)
+        self.scheduling = thread_policy()
         try:
             motor = MotorBoard(self.motor_url)
             motor.configure(WATCHDOG_MS, max(1, min(1000, round(self.cfg.fleet.rate_hz))))
@@ -398,7 +422,11 @@ class Agent:
             self._bus = bus
             ids = frozenset(self.cfg.robot_ids)
             bus.subscribe_states(self._on_state, ids, senders=self.links)
-            bus.subscribe_states(self._on_pose, ids, kind="pose")
+            # everyone's poses: drained by the loop once a tick (Bus.poll_states), 4
+            # ticks' worth of room for every robot
+            self._poses = bus.poll_states(
+                self._on_pose, ids, capacity=max(64, 4 * len(ids)), kind="pose"
+            )
             bus.subscribe_alive(self._on_alive)
             self._clock_sync = ClockSync(bus.ping, self.links).start()
             self._survey = SurveyResponder(
@@ -434,6 +462,8 @@ class Agent:
                         closer()
                     except Exception:  # keep closing the rest
                         log.exception("%s: closing failed", self.robot_id)
+            if self.rt_priority:
+                make_thread_normal()  # the caller's thread goes on as it came
 
     def _check_estop(self, motor: MotorBoard) -> None:
         status = motor.heartbeat()
@@ -538,6 +568,29 @@ class Agent:
         }
 
 
+def pose_due(
+    last: tuple[float, float, float, float, float] | None,
+    now: float,
+    est: tuple[float, float, float, float],
+    heartbeat_s: float,
+    min_gap_s: float,
+    tolerance_m: float = POSE_TOLERANCE_M,
+) -> bool:
+    """Whether a pose is due at ``now`` for the estimate ``est`` (x, y, vx, vy), the last
+    one having been ``last`` (t, x, y, vx, vy; None: none yet): ``heartbeat_s`` after
+    it, or when the others' extrapolation of it is off by more than ``tolerance_m``
+    (but not within ``min_gap_s`` of it)."""
+    if last is None:
+        return True
+    age = now - last[0]
+    if age >= heartbeat_s:
+        return True
+    if age < min_gap_s:
+        return False
+    ex, ey = last[1] + last[3] * age - est[0], last[2] + last[4] * age - est[1]
+    return ex * ex + ey * ey > tolerance_m * tolerance_m
+
+
 class _Loop:
     """One run of the control loop; its state lives here rather than in locals."""
 
@@ -570,8 +623,9 @@ class _Loop:
         # most, each a link delay and two periods) before anyone starts.
         worst = max((d.delay for d in agent.cfg.directed_links()), default=0.0)
         self.start_delay_s = 0.3 + len(agent.cfg.robots) * (worst + 2.0 * agent.period_s)
-        self.pose_every = max(1, round(agent.cfg.fleet.rate_hz / POSE_RATE_HZ))
         self.pose_flags: tuple[bool, int] | None = None  # (ready, go_ns) of the last pose
+        self.pose_sent: tuple[float, float, float, float, float] | None = None  # t, x, v
+        self.pose_heartbeat_s = min(POSE_HEARTBEAT_S, agent.safety.neighbour_stale_s / 2)
         self.seq = 0
         self.diag_seq = 0
 
@@ -694,10 +748,17 @@ class _Loop:
         # the start: with N agents, N^2 full-rate messages, which kept a 16-agent
         # 100 Hz fleet on a 2-core machine too busy ever to become ready.)
         flags = (state.ready, state.go_ns)
-        if self.seq % self.pose_every == 0 or (not self.armed and flags != self.pose_flags):
+        if (not self.armed and flags != self.pose_flags) or self.pose_due(now, est):
             self.bus.publish_state(state, pose=True)
             self.pose_flags = flags
+            self.pose_sent = (now, est[0], est[1], est[2], est[3])
+            a.stats.poses += 1
         a.stats.published += 1
+
+    def pose_due(self, now: float, est: tuple[float, float, float, float]) -> bool:
+        # a quarter tick's slack: a 10 Hz cap at 50 Hz is every 5th tick, not 6th
+        gap = 1.0 / POSE_RATE_HZ - 0.25 * self.a.period_s
+        return pose_due(self.pose_sent, now, est, self.pose_heartbeat_s, gap)
 
     def _step(self) -> None:
         a, sf = self.a, self.a.safety
@@ -706,6 +767,8 @@ class _Loop:
         now = time.monotonic()
         est = None if not self.estimator.initialized else self.estimator.estimate_xy(now)
         reason = self.motor_reason(now)
+        if a._poses is not None:
+            a._poses.drain()
         seen = a._snapshot()
         neighbours, nb_reason = a._neighbours(seen)
         # Ages are the links' effective delays whether or not the robot moves (strict
@@ -850,6 +913,8 @@ class _Loop:
         enc, reading = self.last_enc, self.last_reading
         extra = {
             "heading_rad": round(self.heading, 5),
+            "sent": {"states": self.a.stats.published, "poses": self.a.stats.poses},
+            "scheduling": {"policy": self.a.scheduling[0], "priority": self.a.scheduling[1]},
             "uwb": {
                 "fixes": self.a.stats.uwb_fixes,
                 "rejected": self.a.stats.uwb_rejected,

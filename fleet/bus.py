@@ -117,6 +117,28 @@ def _direct(fn: Callable[[Any], object]) -> Any:
     return zenoh.handlers.Callback(fn, indirect=False)
 
 
+def _origin(include_self: bool) -> Any:
+    # This session's own publications are skipped anyway; REMOTE spares their local
+    # delivery (every agent takes every pose, its own included).
+    return zenoh.Locality.ANY if include_self else zenoh.Locality.REMOTE
+
+
+class StatePoll:
+    """A polled State subscription (:meth:`Bus.poll_states`)."""
+
+    def __init__(self, subscriber: Any, on_sample: Callable[[zenoh.Sample], None]) -> None:
+        self._subscriber = subscriber
+        self._on_sample = on_sample
+
+    def drain(self) -> int:
+        """Handle every sample waiting, oldest first; how many there were."""
+        n = 0
+        while (sample := self._subscriber.try_recv()) is not None:
+            self._on_sample(sample)
+            n += 1
+        return n
+
+
 def zenoh_config(
     section: ZenohSection,
     *,
@@ -552,7 +574,54 @@ class Bus:
         ``callback`` runs on a Zenoh thread; an exception from it is logged and
         counted as ``callback_error``. Live until :meth:`close`.
         """
-        session = self._open_session()
+        on_sample = self._state_handler(callback, known_ids, include_self, kind)
+        for key in self._state_keys(senders, kind):
+            self._declared.append(
+                self._open_session().declare_subscriber(
+                    key, _direct(on_sample), allowed_origin=_origin(include_self)
+                )
+            )
+
+    def poll_states(
+        self,
+        callback: StateCallback,
+        known_ids: Set[str] | None,
+        *,
+        capacity: int,
+        kind: Literal["state", "pose"] = "pose",
+    ) -> StatePoll:
+        """As :meth:`subscribe_states` (every sender, this robot's own skipped), but the
+        samples wait in a ring of ``capacity`` (the oldest overwritten) until
+        :meth:`StatePoll.drain` runs ``callback`` on them, on the caller's thread.
+
+        Why: a callback runs on a Zenoh thread, which must take the GIL from the
+        control loop for every sample; with everyone's poses that is ``10 (N - 1)``
+        hand-offs a second per agent, and on a machine emulating a whole fleet the
+        thread holding the GIL is often descheduled while the loop waits for it. A
+        ring costs the Zenoh thread no Python at all, and the loop drains it once a
+        tick. For data where only the latest matters and a tick's wait is nothing.
+        """
+        on_sample = self._state_handler(callback, known_ids, False, kind)
+        (key,) = self._state_keys(None, kind)
+        sub = self._open_session().declare_subscriber(
+            key, zenoh.handlers.RingChannel(capacity), allowed_origin=_origin(False)
+        )
+        self._declared.append(sub)
+        return StatePoll(sub, on_sample)
+
+    def _state_keys(self, senders: Iterable[str] | None, kind: str) -> list[str]:
+        if senders is None:
+            return [f"{self.prefix}/*/{kind}"]
+        key_of = state_key if kind == "state" else pose_key
+        return [key_of(self.prefix, s) for s in senders]
+
+    def _state_handler(
+        self,
+        callback: StateCallback,
+        known_ids: Set[str] | None,
+        include_self: bool,
+        kind: str,
+    ) -> Callable[[zenoh.Sample], None]:
         ids = None if known_ids is None else frozenset(known_ids)
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -579,19 +648,7 @@ class Bus:
                 log.exception("state callback failed")
                 self._count(self._drops, CALLBACK_ERROR)
 
-        if senders is None:
-            keys = [f"{self.prefix}/*/{kind}"]
-        else:
-            keys = [
-                (state_key if kind == "state" else pose_key)(self.prefix, s) for s in senders
-            ]
-        # This session's own publications are skipped below anyway; REMOTE spares the
-        # local delivery (every agent takes every pose, its own included).
-        origin = zenoh.Locality.ANY if include_self else zenoh.Locality.REMOTE
-        for key in keys:
-            self._declared.append(
-                session.declare_subscriber(key, _direct(on_sample), allowed_origin=origin)
-            )
+        return on_sample
 
     def publish_diag(self, payload: bytes) -> None:
         """Publish this robot's diagnostics (an encoded :mod:`fleet.diag` map)."""

@@ -324,6 +324,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="write every control tick's inputs and outputs into this MCAP file, for "
         "fleet replay --check (a write error is logged; the robot goes on)",
     )
+    ag.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run the control loop's thread SCHED_FIFO at priority N (1-99; needs root, "
+        "CAP_SYS_NICE or an rtprio limit): it then wakes on time on a busy computer "
+        "(docs/scaling.md); default 0, normal scheduling",
+    )
     ag.set_defaults(func=cmd_agent)
 
     pg = sub.add_parser(
@@ -996,6 +1005,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         clock_offset_ns=round(args.clock_offset_ms * 1e6),
         release_estop=args.release_estop,
         log_path=args.log,
+        rt_priority=args.rt_priority,
     )
 
     with _stop_on_signals() as stop:  # seen by the loop within one period

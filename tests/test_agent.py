@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from fleet.agent import Agent
+from fleet.agent import Agent, pose_due
 from fleet.bus import isolated_config
 from fleet.config import FleetConfig, parse_config
 from fleet.launch import free_port
@@ -168,6 +168,9 @@ def test_three_agents_converge_to_formation() -> None:
         print(f"stats {stats}")
         for a in fleet.agents.values():
             assert a.stats.published > 100
+            # dead-reckoned poses: at most 10 Hz while moving, a 4 Hz heartbeat still
+            # (and a few before the start, on every change of ready/go)
+            assert a.stats.published / 13 <= a.stats.poses <= a.stats.published / 5 + 10
             assert a.stats.uwb_fixes > 10
             assert a.stats.encoder_reports > 100
             assert a.stats.overruns < a.stats.loops * 0.05
@@ -370,6 +373,11 @@ to = "r2"
     [
         (["--robot", "r9"], 2, "r9"),  # unknown robot: a config/usage error
         (["--robot", "r2"], 1, "sim"),  # devices are "sim": run fleet emulate first
+        (  # checked before any device is opened
+            ["--robot", "r2", "--motor", "/dev/null", "--uwb", "/dev/null", "--rt-priority", "100"],
+            1,
+            "--rt-priority 100",
+        ),
     ],
 )
 def test_agent_cli_refuses_in_one_line(
@@ -390,3 +398,26 @@ def test_agent_cli_refuses_in_one_line(
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0]
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("last", "now", "est", "due"),
+    [
+        (None, 0.0, (0.0, 0.0, 0.0, 0.0), True),  # the first one
+        ((0.0, 1.0, 2.0, 0.0, 0.0), 0.2, (1.0, 2.0, 0.0, 0.0), False),  # still, within 0.25 s
+        ((0.0, 1.0, 2.0, 0.0, 0.0), 0.25, (1.0, 2.0, 0.0, 0.0), True),  # the heartbeat
+        # moving as announced: the others' extrapolation is right, nothing to send
+        ((0.0, 1.0, 2.0, 0.5, 0.0), 0.2, (1.1, 2.0, 0.5, 0.0), False),
+        # turned: 0.1 s at 0.5 m/s the other way is 5 cm off, past the 2 cm
+        ((0.0, 1.0, 2.0, 0.5, 0.0), 0.1, (1.0, 2.0, -0.5, 0.0), True),
+        ((0.0, 1.0, 2.0, 0.5, 0.0), 0.05, (0.95, 2.0, -0.5, 0.0), False),  # but not so soon
+        ((0.0, 1.0, 2.0, 0.0, 0.0), 0.15, (1.0, 2.019, 0.0, 0.0), False),  # 1.9 cm: inside
+    ],
+)
+def test_pose_is_due_when_the_extrapolation_is_off_or_old(
+    last: tuple[float, float, float, float, float] | None,
+    now: float,
+    est: tuple[float, float, float, float],
+    due: bool,
+) -> None:
+    assert pose_due(last, now, est, heartbeat_s=0.25, min_gap_s=0.095) is due

@@ -183,6 +183,33 @@ def test_states_arrive_decoded_and_hostile_payloads_are_counted(endpoint: str) -
         a.close()
 
 
+def test_polled_poses_wait_in_a_ring_until_drained(pair: tuple[Bus, Bus]) -> None:
+    """Bus.poll_states: nothing runs until drain(); drain() hands every waiting pose to
+    the callback on the caller's thread, oldest first; past its capacity the ring keeps
+    the newest (the checks are subscribe_states's own code, tested above)."""
+    a, b = pair
+    got: list[tuple[State, threading.Thread]] = []
+    poll = a.poll_states(lambda s: got.append((s, threading.current_thread())), IDS, capacity=8)
+    seq = iter(range(1, 1_000_000))
+    # until the subscription has reached B (the first puts may go nowhere)
+    assert _wait(
+        lambda: poll.drain() > 0,
+        tick=lambda: b.publish_state(_state("r2", next(seq)), pose=True),
+    )
+    got.clear()
+    first = next(seq)
+    for n in range(first, first + 20):
+        b.publish_state(_state("r2", n), pose=True)
+    b.publish_state(_state("r2", 10**6))  # a State, not a pose: not this subscription's
+    a.publish_state(_state("r1", 1), pose=True)  # own poses are skipped
+    time.sleep(0.3)
+    assert got == []  # nothing without a drain
+    assert poll.drain() == 8
+    assert [s.seq for s, _ in got] == list(range(first + 12, first + 20))  # the newest 8
+    assert all(t is threading.current_thread() for _, t in got)
+    assert poll.drain() == 0
+
+
 # ------------------------------------------------------------------- ping
 
 

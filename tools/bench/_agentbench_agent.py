@@ -122,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--raw-connect", action="append", default=[])
     p.add_argument("--raw-rate", type=float, default=50.0)
     p.add_argument("--duration", type=float, help="safety net: stop after this many s")
+    p.add_argument("--rt-priority", type=int, default=0, help="as fleet agent's")
     args = p.parse_args(argv)
 
     cfg = load_config(args.config)
@@ -131,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         motor_url=args.motor,
         uwb_url=args.uwb,
         zenoh=_zconf(args.listen, args.connect),
+        rt_priority=args.rt_priority,
     )
     raw = (
         RawPair(args.robot, _zconf(args.raw_listen, args.raw_connect), args.raw_rate)

@@ -49,10 +49,15 @@ AGENT_WORKER = HERE / "_agentbench_agent.py"
 
 
 def agent_argv(
-    cfg_path: Path, robot_id: str, devices: dict[str, dict[str, str]], port: int, lifetime_s: float
+    cfg_path: Path,
+    robot_id: str,
+    devices: dict[str, dict[str, str]],
+    port: int,
+    lifetime_s: float,
+    rt_priority: int = 0,
 ) -> list[str]:
     """The command line of one agent worker listening on ``port``; ``lifetime_s`` is its
-    ``--duration``, a safety net against orphans."""
+    ``--duration``, a safety net against orphans; ``rt_priority`` as ``fleet agent``'s."""
     return [
         sys.executable,
         str(AGENT_WORKER),
@@ -68,6 +73,8 @@ def agent_argv(
         endpoint(port),
         "--duration",
         f"{lifetime_s:g}",
+        "--rt-priority",
+        str(rt_priority),
     ]
 
 

@@ -34,12 +34,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", required=True)
     p.add_argument("--spec", required=True, help="JSON list of agents (module doc)")
     p.add_argument("--duration", type=float, help="safety net: stop after this many s")
+    p.add_argument("--rt-priority", type=int, default=0, help="each agent's loop thread's")
     args = p.parse_args(argv)
     cfg = load_config(args.config)
     specs: list[dict[str, Any]] = json.loads(args.spec)
     agents = [
         Agent(cfg, s["robot"], motor_url=s["motor"], uwb_url=s["uwb"],
-              zenoh=isolated_config([s["listen"]], list(s.get("connect", []))))
+              zenoh=isolated_config([s["listen"]], list(s.get("connect", []))),
+              rt_priority=args.rt_priority)
         for s in specs
     ]
     stop = threading.Event()

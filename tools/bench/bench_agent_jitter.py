@@ -146,7 +146,7 @@ def _measure(
 
 def _spawn_groups(
     group: c.ProcGroup, cfg_path: Path, ids: list[str], devices: dict[str, dict[str, str]],
-    per_process: int, lifetime_s: float, start_timeout_s: float,
+    per_process: int, lifetime_s: float, start_timeout_s: float, rt_priority: int = 0,
 ) -> tuple[list[c.Proc], list[int]]:
     """``--per-process K``: the N agents in ceil(N/K) worker processes of K agents each
     (tools/bench/_agentbench_multi.py), each agent listening on its own port and
@@ -163,7 +163,8 @@ def _spawn_groups(
                          "connect": [c.endpoint(q) for q in ports + mine]})
             mine.append(port)
         argv = [sys.executable, str(MULTI_WORKER), "--config", str(cfg_path),
-                "--spec", json.dumps(spec), "--duration", f"{lifetime_s:g}"]
+                "--spec", json.dumps(spec), "--duration", f"{lifetime_s:g}",
+                "--rt-priority", str(rt_priority)]
         proc = group.spawn(f"w{g // per_process + 1}", argv, stdout=True)
         for port in mine:
             c.wait_listening(port, proc.popen, start_timeout_s)
@@ -173,7 +174,8 @@ def _spawn_groups(
 
 
 def run_agents(
-    n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1
+    n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1,
+    rt_priority: int = 0,
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
@@ -187,7 +189,7 @@ def run_agents(
         devices = c.start_emulator(group, cfg_path, lifetime + 60.0)
 
         def argv_for(i: int, port: int) -> list[str]:
-            return c.agent_argv(cfg_path, ids[i], devices, port, lifetime)
+            return c.agent_argv(cfg_path, ids[i], devices, port, lifetime, rt_priority)
 
         t0 = time.monotonic()
         if per_process == 1:
@@ -195,7 +197,7 @@ def run_agents(
         else:
             restarts = 0
             procs, ports = _spawn_groups(group, cfg_path, ids, devices, per_process,
-                                         lifetime, 60.0 + 10.0 * per_process)
+                                         lifetime, 60.0 + 10.0 * per_process, rt_priority)
         c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
@@ -228,8 +230,10 @@ def run_agents(
         for r in fresh
     ]
     return {
-        "kind": "agents" if per_process == 1 else f"agents/{per_process}",
+        "kind": ("agents" if per_process == 1 else f"agents/{per_process}")
+        + (f" rt{rt_priority}" if rt_priority else ""),
         "agents_per_process": per_process,
+        "rt_priority": rt_priority,
         "robots": n,
         "rate_hz": rate,
         "duration_s": duration_s,
@@ -303,7 +307,7 @@ def run_bare(
 def render(rows: list[dict[str, Any]]) -> bool:
     print(f"Python {platform.python_version()}, {os.cpu_count()} CPUs; jitter in ms")
     head = (
-        f"  {'processes':<13} {'N':>3} {'Hz':>4} {'p50':>7} {'p99 med':>8} {'p99 max':>8} "
+        f"  {'processes':<16} {'N':>3} {'Hz':>4} {'p50':>7} {'p99 med':>8} {'p99 max':>8} "
         f"{'max':>7} {'overruns':>14} {'cpu machine':>11} {'emu':>5} {'ours':>5} {'load':>5}"
     )
     print(head)
@@ -312,10 +316,10 @@ def render(rows: list[dict[str, Any]]) -> bool:
     for r in rows:
         if "error" in r:
             first = r["error"].splitlines()[0]
-            print(f"  {r['kind']:<13} {r['robots']:>3} {r['rate_hz']:>4g} FAILED: {first}")
-            if r["kind"] == "agents" and r["robots"] == 16 and r["rate_hz"] == 100:
+            print(f"  {r['kind']:<16} {r['robots']:>3} {r['rate_hz']:>4g} FAILED: {first}")
+            if r["kind"].split()[0] == "agents" and r["robots"] == 16 and r["rate_hz"] == 100:
                 ok = False
-                verdicts.append("target agents 16 at 100 Hz: MISSED (the run failed)")
+                verdicts.append(f"target {r['kind']} 16 at 100 Hz: MISSED (the run failed)")
             continue
         s, cpu = r["summary"], r["cpu"]
         over = f"{s['overruns']}/{s['loops']}"
@@ -330,18 +334,18 @@ def render(rows: list[dict[str, Any]]) -> bool:
         if s["reported"] < s["processes"]:
             note += f"  (only {s['reported']}/{s['processes']} reported in the window)"
         print(
-            f"  {r['kind']:<13} {r['robots']:>3} {r['rate_hz']:>4g} {c.fmt(s['p50_median_ms']):>7} "
+            f"  {r['kind']:<16} {r['robots']:>3} {r['rate_hz']:>4g} {c.fmt(s['p50_median_ms']):>7} "
             f"{c.fmt(s['p99_median_ms']):>8} {c.fmt(s['p99_max_ms']):>8} {c.fmt(s['max_ms']):>7} "
             f"{over:>14} {cpu['machine_cores']:>11.2f} {emu:>5} {cpu['workers_cores']:>5.2f} "
             f"{cpu['load_average_start'][0]:>5.2f}{note}"
         )
         p99 = s["p99_max_ms"]
-        if r["kind"] == "agents" and r["robots"] == 16 and r["rate_hz"] == 100:
+        if r["kind"].split()[0] == "agents" and r["robots"] == 16 and r["rate_hz"] == 100:
             met = p99 is not None and p99 < TARGET_AGENT_P99_MS
             met &= s["reported"] == s["processes"] and not r.get("exited_early")
             ok &= met
             verdicts.append(
-                f"target agents 16 at 100 Hz p99 < {TARGET_AGENT_P99_MS:g} ms: "
+                f"target {r['kind']} 16 at 100 Hz p99 < {TARGET_AGENT_P99_MS:g} ms: "
                 + ("met" if met else "MISSED")
             )
         if r["kind"].startswith("bare") and r["robots"] == 32 and r["rate_hz"] == 100:
@@ -389,6 +393,11 @@ def main(argv: list[str] | None = None) -> int:
         help="agents per worker process (comma list; 1: one process per agent, as the "
         "demo runs them; K > 1: tools/bench/_agentbench_multi.py, K agents on threads)",
     )
+    p.add_argument(
+        "--rt-priority", type=_ints, default=[0], metavar="P,...",
+        help="the agents' loop threads' SCHED_FIFO priority (fleet agent --rt-priority; "
+        "comma list, each a row of its own, side by side; 0: normal scheduling)",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
     args = p.parse_args(argv)
@@ -407,14 +416,15 @@ def main(argv: list[str] | None = None) -> int:
                     "none": [],
                 }[args.baseline]
                 kinds = [BARE_KINDS[x] for x in subs] + (
-                    [] if args.no_agents else [f"agents/{k}" for k in args.per_process])
+                    [] if args.no_agents
+                    else [f"agents/{k}/{rt}" for k in args.per_process for rt in args.rt_priority])
                 by_kind = {v: k for k, v in BARE_KINDS.items()}
                 for kind in kinds:
                     c.log(f"{kind}, {n} at {rate:g} Hz")
                     try:
                         if kind.startswith("agents/"):
-                            k = int(kind.split("/")[1])
-                            rows.append(run_agents(n, rate, args.duration, args.settle, k))
+                            k, rt = (int(x) for x in kind.split("/")[1:])
+                            rows.append(run_agents(n, rate, args.duration, args.settle, k, rt))
                         else:
                             rows.append(
                                 run_bare(n, rate, args.duration, args.settle, by_kind[kind])
