@@ -179,9 +179,12 @@ class Agent:
 
     ``motor_url``/``uwb_url`` override the robot's configured devices (which must then not
     be ``"sim"``: the emulator's ptys are given explicitly). ``zenoh`` is the session
-    config (see :func:`fleet.bus.zenoh_config`). ``release_estop`` lets the agent release
-    an e-stop it finds engaged at start. ``log_path``: write every control tick's inputs
-    and outputs there (:mod:`fleet.agent_log`), for ``fleet replay --check``.
+    config (see :func:`fleet.bus.zenoh_config`); or ``session``, an open session that
+    several agents of one process share (:class:`fleet.bus.Bus`). ``release_estop`` lets
+    the agent release an e-stop it finds engaged at start. ``log_path``: write every
+    control tick's inputs and outputs there (:mod:`fleet.agent_log`), for ``fleet replay
+    --check``. ``rt_priority``: the loop thread's ``SCHED_FIFO`` priority
+    (:mod:`fleet.realtime`; 0, normal scheduling).
     """
 
     def __init__(
@@ -191,7 +194,8 @@ class Agent:
         *,
         motor_url: str | None = None,
         uwb_url: str | None = None,
-        zenoh: zenoh.Config,
+        zenoh: zenoh.Config | None = None,
+        session: zenoh.Session | None = None,
         clock_offset_ns: int = 0,
         release_estop: bool = False,
         log_path: str | Path | None = None,
@@ -211,7 +215,10 @@ class Agent:
                     f'robot {robot_id} {what} is "sim": give the emulated device path '
                     f"(fleet emulate prints it) with --{what}"
                 )
+        if (zenoh is None) == (session is None):
+            raise FleetError("Agent: give zenoh= (its own session's config) or session=")
         self.zenoh_config = zenoh
+        self.session = session  # shared with other agents of this process (fleet.bus.Bus)
         self.safety = cfg.safety
         try:
             Fence.from_room(cfg.room, cfg.safety.fence_margin)  # fail before any device
@@ -417,7 +424,13 @@ class Agent:
             self._check_estop(motor)
             tag = UwbTag(self.uwb_url)
             poller = UwbPoller(tag, min(UWB_RATE_MAX_HZ, self.cfg.fleet.rate_hz)).start()
-            bus = Bus(self.cfg.key_prefix, self.robot_id, self.zenoh_config, clock=self.clock_ns)
+            bus = Bus(
+                self.cfg.key_prefix,
+                self.robot_id,
+                self.zenoh_config,
+                clock=self.clock_ns,
+                session=self.session,
+            )
             bus.open()
             self._bus = bus
             ids = frozenset(self.cfg.robot_ids)

@@ -117,12 +117,6 @@ def _direct(fn: Callable[[Any], object]) -> Any:
     return zenoh.handlers.Callback(fn, indirect=False)
 
 
-def _origin(include_self: bool) -> Any:
-    # This session's own publications are skipped anyway; REMOTE spares their local
-    # delivery (every agent takes every pose, its own included).
-    return zenoh.Locality.ANY if include_self else zenoh.Locality.REMOTE
-
-
 class StatePoll:
     """A polled State subscription (:meth:`Bus.poll_states`)."""
 
@@ -444,16 +438,25 @@ class Bus:
     Thread safety: :meth:`publish_state`, :meth:`ping`, :meth:`alive_peers` and
     :meth:`drops` may be called from any thread once open. Callbacks passed to
     :meth:`subscribe_states` and :meth:`subscribe_alive` run on Zenoh threads.
+
+    ``session``: use this open session instead of opening one (``config`` is then
+    unused, and :meth:`close` leaves the session open): several robots' agents in one
+    process, as a computer that emulates a fleet runs them. Their messages to each
+    other are then delivered inside the process, so subscriptions take local
+    publications too (a robot's own are skipped by key, as always).
     """
 
     def __init__(
         self,
         prefix: str,
         robot_id: str | None,
-        config: zenoh.Config,
+        config: zenoh.Config | None,
         *,
         clock: Callable[[], int] = time.time_ns,
+        session: zenoh.Session | None = None,
     ) -> None:
+        if config is None and session is None:
+            raise ValueError("Bus needs a zenoh.Config or an open session")
         self.prefix = prefix
         # The wall clock (ns) that stamps ping exchanges: the agent's own clock, which
         # on a robot without NTP is off from its neighbours' by an offset ping measures.
@@ -463,6 +466,7 @@ class Bus:
         # answers no ping and holds no liveliness token, so no agent counts it as a robot.
         self._state_key = None if robot_id is None else state_key(prefix, robot_id)
         self._config = config
+        self._shared = session
         self._session: zenoh.Session | None = None
         self._publisher: zenoh.Publisher | None = None
         self._diag_publisher: zenoh.Publisher | None = None
@@ -479,7 +483,11 @@ class Bus:
         """Open the session and declare the publisher, ping queryable and token."""
         if self._session is not None:
             raise RuntimeError("bus already open")
-        session = zenoh.open(self._config)
+        if self._shared is not None:
+            session = self._shared
+        else:
+            assert self._config is not None
+            session = zenoh.open(self._config)
         self._session = session
         if self.robot_id is None or self._state_key is None:
             return self
@@ -515,7 +523,8 @@ class Bus:
                     entity.undeclare()
                 except Exception:  # the session may already be gone; close anyway
                     log.debug("undeclare failed", exc_info=True)
-        session.close()  # type: ignore[no-untyped-call]  # the stub leaves it unannotated
+        if self._shared is None:
+            session.close()  # type: ignore[no-untyped-call]  # the stub leaves it unannotated
 
     def __enter__(self) -> Self:
         return self.open()
@@ -578,7 +587,7 @@ class Bus:
         for key in self._state_keys(senders, kind):
             self._declared.append(
                 self._open_session().declare_subscriber(
-                    key, _direct(on_sample), allowed_origin=_origin(include_self)
+                    key, _direct(on_sample), allowed_origin=self._origin(include_self)
                 )
             )
 
@@ -604,10 +613,18 @@ class Bus:
         on_sample = self._state_handler(callback, known_ids, False, kind)
         (key,) = self._state_keys(None, kind)
         sub = self._open_session().declare_subscriber(
-            key, zenoh.handlers.RingChannel(capacity), allowed_origin=_origin(False)
+            key, zenoh.handlers.RingChannel(capacity), allowed_origin=self._origin(False)
         )
         self._declared.append(sub)
         return StatePoll(sub, on_sample)
+
+    def _origin(self, include_self: bool) -> Any:
+        # This robot's own publications are skipped anyway; REMOTE spares their local
+        # delivery (every agent takes every pose, its own included). On a shared session
+        # the other robots of the process are local too.
+        if include_self or self._shared is not None:
+            return zenoh.Locality.ANY
+        return zenoh.Locality.REMOTE
 
     def _state_keys(self, senders: Iterable[str] | None, kind: str) -> list[str]:
         if senders is None:

@@ -49,12 +49,14 @@ def _config(robots: dict[str, tuple[tuple[float, float], tuple[float, float]]]) 
 
 
 class _Fleet:
-    def __init__(self, cfg: FleetConfig, emu: FleetEmulator) -> None:
+    def __init__(self, cfg: FleetConfig, emu: FleetEmulator, shared: bool = False) -> None:
         self.cfg = cfg
         self.emu = emu
         devices = emu.devices()
         ports = [f"tcp/{LOCALHOST}:{free_port()}" for _ in cfg.robots]
         self.ports = ports
+        # shared: every agent on one session, as several agents in one process run
+        self.session = zenoh.open(_zconf(ports[0], [])) if shared else None
         self.agents: dict[str, Agent] = {}
         self.stops: dict[str, threading.Event] = {}
         self.threads: dict[str, threading.Thread] = {}
@@ -65,7 +67,8 @@ class _Fleet:
                 r.id,
                 motor_url=devices[r.id]["motor"],
                 uwb_url=devices[r.id]["uwb"],
-                zenoh=_zconf(ports[i], ports[:i]),
+                zenoh=None if self.session else _zconf(ports[i], ports[:i]),
+                session=self.session,
             )
             self.stops[r.id] = threading.Event()
 
@@ -102,6 +105,7 @@ class _Fleet:
 @contextmanager
 def _fleet(
     robots: dict[str, tuple[tuple[float, float], tuple[float, float]]],
+    shared: bool = False,
 ) -> Iterator[_Fleet]:
     threads_before = set(threading.enumerate())
     cfg = _config(robots)
@@ -115,13 +119,15 @@ def _fleet(
     assert device_dir is not None
     fleet: _Fleet | None = None
     try:
-        fleet = _Fleet(cfg, emu)
+        fleet = _Fleet(cfg, emu, shared)
         fleet.start()
         yield fleet
     finally:
         if fleet is not None:
             for rid in fleet.agents:
                 fleet.stop(rid)
+            if fleet.session is not None:
+                fleet.session.close()  # type: ignore[no-untyped-call]
         emu.stop()
     assert fleet.errors == {}, fleet.errors
     assert not Path(device_dir).exists()
@@ -182,6 +188,21 @@ def test_three_agents_converge_to_formation() -> None:
         assert after < 0.1
     for a in fleet.agents.values():
         assert a.stats.stopped
+
+
+@pytest.mark.timeout(60)
+def test_agents_sharing_one_session_drive_on_each_others_states() -> None:
+    """Two agents of one process on one Zenoh session (an emulating host's setup,
+    docs/scaling.md): their States and poses are delivered inside the process, and
+    both drive on them."""
+    robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
+    with _fleet(robots, shared=True) as fleet:
+        assert _wait(lambda: all(not a.stats.stopped for a in fleet.agents.values()), 10.0)
+        time.sleep(0.5)
+        for a in fleet.agents.values():
+            assert a.neighbour_states() > 10
+            assert a.stats.poses > 0 and not a.stats.stopped
+        assert np.max(np.abs(fleet.emu.world.wheel_setpoints(1))) > 0.1
 
 
 @pytest.mark.timeout(60)

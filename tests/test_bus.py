@@ -210,6 +210,44 @@ def test_polled_poses_wait_in_a_ring_until_drained(pair: tuple[Bus, Bus]) -> Non
     assert poll.drain() == 0
 
 
+def test_robots_sharing_a_session_hear_each_other_inside_the_process(endpoint: str) -> None:
+    """Two robots' buses on one session (several agents in one process): States, polled
+    poses, pings and liveliness reach the other robot of the process, a robot's own are
+    still skipped, and closing a bus leaves the shared session to its owner."""
+    session = zenoh.open(_config(listen=(endpoint,)))
+    r1 = Bus(PREFIX, "r1", None, session=session)
+    r2 = Bus(PREFIX, "r2", None, session=session)
+    got: list[State] = []
+    alive: list[tuple[str, bool]] = []
+    try:
+        r1.open()
+        r2.open()
+        r1.subscribe_states(got.append, IDS)
+        r1.subscribe_alive(lambda rid, up: alive.append((rid, up)))
+        poses: list[State] = []
+        poll = r1.poll_states(poses.append, IDS, capacity=16)
+        seq = iter(range(1, 1_000_000))
+        assert _wait(lambda: bool(got), tick=lambda: r2.publish_state(_state("r2", next(seq))))
+        r1.publish_state(_state("r1", 1))
+        r2.publish_state(_state("r2", 10**6), pose=True)
+        r1.publish_state(_state("r1", 2), pose=True)
+        assert _wait(lambda: poll.drain() > 0 or bool(poses))
+        time.sleep(0.05)
+        poll.drain()
+        assert {s.id for s in got} == {"r2"} and [(s.id, s.seq) for s in poses] == [("r2", 10**6)]
+        sample = r1.ping("r2", 1.0)
+        assert sample is not None and sample[0] > 0
+        assert ("r2", True) in alive
+        r2.close()
+        assert _wait(lambda: ("r2", False) in alive)
+        assert r1.ping("r2", 0.3) is None
+        session.put(f"{PREFIX}/still-open", b"")  # r2's close left the session open
+    finally:
+        r2.close()
+        r1.close()
+        session.close()  # type: ignore[no-untyped-call]
+
+
 # ------------------------------------------------------------------- ping
 
 

@@ -1,13 +1,22 @@
 """Worker of bench_agent_jitter.py --per-process K: K real agents in one process.
 
-    python tools/bench/_agentbench_multi.py --config F --spec JSON [--duration S]
+    python tools/bench/_agentbench_multi.py --config F --spec JSON [--duration S] \
+        [--rt-priority P] [--shared-session]
 
 ``--spec`` is a JSON list of ``{"robot", "motor", "uwb", "listen", "connect": [...]}``:
 one :class:`fleet.agent.Agent` per entry, each with its own Zenoh session (as on a robot:
 nothing is shared but the process), each run on a thread of its own. Why: K agents in
 one process share one interpreter, one Zenoh runtime and one set of page tables, where K
 processes pay each of those K times and wake K schedulers' worth of threads; whether
-that beats the GIL they now share is what the benchmark measures.
+that beats the GIL they now share is what the benchmark measures. ``--shared-session``:
+the K agents share one Zenoh session instead (listening on the first entry's
+``listen``, connected to its ``connect``), so what they send each other is delivered
+inside the process, with no socket and no Zenoh thread woken. ``--switch-interval S``:
+the interpreter's GIL switch interval (5 ms by default: a loop that wakes while another
+agent's thread computes may wait that long). ``--threads-rt P``: every thread of the
+process, Zenoh's and the serial readers' included, ``SCHED_FIFO`` at P (the loops at
+``--rt-priority``, above it), so that no thread holding the GIL is preempted by the
+emulator or another process's normal threads.
 
 SIGUSR1 clears every agent's timing records (``Agent.reset_timing``) from a helper
 thread; SIGINT/SIGTERM stop them all. At exit one JSON line on stdout:
@@ -18,11 +27,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
 import time
 from typing import Any
+
+import zenoh
 
 from fleet.agent import Agent
 from fleet.bus import isolated_config
@@ -35,13 +47,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--spec", required=True, help="JSON list of agents (module doc)")
     p.add_argument("--duration", type=float, help="safety net: stop after this many s")
     p.add_argument("--rt-priority", type=int, default=0, help="each agent's loop thread's")
+    p.add_argument("--shared-session", action="store_true", help="one session for all")
+    p.add_argument("--switch-interval", type=float, default=0.0, help="sys.setswitchinterval")
+    p.add_argument("--threads-rt", type=int, default=0, help="every thread SCHED_FIFO at P")
     args = p.parse_args(argv)
+    if args.switch_interval:
+        sys.setswitchinterval(args.switch_interval)
+    if args.threads_rt:
+        # before any thread exists, so that every one inherits it (Zenoh's too)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.threads_rt))
     cfg = load_config(args.config)
     specs: list[dict[str, Any]] = json.loads(args.spec)
+    session = None
+    if args.shared_session:
+        session = zenoh.open(isolated_config([specs[0]["listen"]], specs[0].get("connect", [])))
     agents = [
         Agent(cfg, s["robot"], motor_url=s["motor"], uwb_url=s["uwb"],
-              zenoh=isolated_config([s["listen"]], list(s.get("connect", []))),
-              rt_priority=args.rt_priority)
+              zenoh=None if session else isolated_config([s["listen"]], s.get("connect", [])),
+              session=session, rt_priority=args.rt_priority)
         for s in specs
     ]
     stop = threading.Event()
@@ -80,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     for t in threads:
         t.join()
     stop.set()
+    if session is not None:
+        session.close()  # type: ignore[no-untyped-call]
     out = {
         "ran_s": time.monotonic() - t0,
         "agents": [

@@ -147,6 +147,7 @@ def _measure(
 def _spawn_groups(
     group: c.ProcGroup, cfg_path: Path, ids: list[str], devices: dict[str, dict[str, str]],
     per_process: int, lifetime_s: float, start_timeout_s: float, rt_priority: int = 0,
+    shared: bool = False, extra: tuple[str, ...] = (),
 ) -> tuple[list[c.Proc], list[int]]:
     """``--per-process K``: the N agents in ceil(N/K) worker processes of K agents each
     (tools/bench/_agentbench_multi.py), each agent listening on its own port and
@@ -157,14 +158,16 @@ def _spawn_groups(
         spec = []
         mine: list[int] = []
         for rid in ids[g:g + per_process]:
-            port = c.free_port()
+            port = mine[0] if shared and mine else c.free_port()
             spec.append({"robot": rid, "motor": devices[rid]["motor"],
                          "uwb": devices[rid]["uwb"], "listen": c.endpoint(port),
-                         "connect": [c.endpoint(q) for q in ports + mine]})
-            mine.append(port)
+                         "connect": [c.endpoint(q) for q in ports + mine if q != port]})
+            if port not in mine:
+                mine.append(port)
         argv = [sys.executable, str(MULTI_WORKER), "--config", str(cfg_path),
                 "--spec", json.dumps(spec), "--duration", f"{lifetime_s:g}",
-                "--rt-priority", str(rt_priority)]
+                "--rt-priority", str(rt_priority), *extra] + (
+                    ["--shared-session"] if shared else [])
         proc = group.spawn(f"w{g // per_process + 1}", argv, stdout=True)
         for port in mine:
             c.wait_listening(port, proc.popen, start_timeout_s)
@@ -175,7 +178,7 @@ def _spawn_groups(
 
 def run_agents(
     n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1,
-    rt_priority: int = 0,
+    rt_priority: int = 0, shared: bool = False, multi_extra: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
@@ -197,7 +200,8 @@ def run_agents(
         else:
             restarts = 0
             procs, ports = _spawn_groups(group, cfg_path, ids, devices, per_process,
-                                         lifetime, 60.0 + 10.0 * per_process, rt_priority)
+                                         lifetime, 60.0 + 10.0 * per_process, rt_priority,
+                                         shared, multi_extra)
         c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
@@ -231,8 +235,11 @@ def run_agents(
     ]
     return {
         "kind": ("agents" if per_process == 1 else f"agents/{per_process}")
+        + ("s" if shared and per_process > 1 else "")
         + (f" rt{rt_priority}" if rt_priority else ""),
         "agents_per_process": per_process,
+        "shared_session": shared and per_process > 1,
+        "multi_options": list(multi_extra) if per_process > 1 else [],
         "rt_priority": rt_priority,
         "robots": n,
         "rate_hz": rate,
@@ -317,7 +324,7 @@ def render(rows: list[dict[str, Any]]) -> bool:
         if "error" in r:
             first = r["error"].splitlines()[0]
             print(f"  {r['kind']:<16} {r['robots']:>3} {r['rate_hz']:>4g} FAILED: {first}")
-            if r["kind"].split()[0] == "agents" and r["robots"] == 16 and r["rate_hz"] == 100:
+            if r["kind"].startswith("agents") and r["robots"] == 16 and r["rate_hz"] == 100:
                 ok = False
                 verdicts.append(f"target {r['kind']} 16 at 100 Hz: MISSED (the run failed)")
             continue
@@ -329,6 +336,8 @@ def render(rows: list[dict[str, Any]]) -> bool:
             note = f"  ({r['driving_at_end']}/{r['robots']} driving at the end)"
         if r.get("exited_early"):
             note += f"  ({r['exited_early']} exited during the window)"
+        if r.get("multi_options"):
+            note += f"  ({' '.join(r['multi_options'])})"
         if r.get("restarts"):
             note += f"  ({r['restarts']} restarted at start-up)"
         if s["reported"] < s["processes"]:
@@ -340,7 +349,7 @@ def render(rows: list[dict[str, Any]]) -> bool:
             f"{cpu['load_average_start'][0]:>5.2f}{note}"
         )
         p99 = s["p99_max_ms"]
-        if r["kind"].split()[0] == "agents" and r["robots"] == 16 and r["rate_hz"] == 100:
+        if r["kind"].startswith("agents") and r["robots"] == 16 and r["rate_hz"] == 100:
             met = p99 is not None and p99 < TARGET_AGENT_P99_MS
             met &= s["reported"] == s["processes"] and not r.get("exited_early")
             ok &= met
@@ -361,6 +370,15 @@ def render(rows: list[dict[str, Any]]) -> bool:
     if not verdicts:
         print("(no target configuration in this run: 16 agents / 32 bare at 100 Hz)")
     return ok
+
+
+def _groupings(text: str) -> list[tuple[int, bool]]:
+    """``1,4,8s`` -> [(1, False), (4, False), (8, True)] (``s``: one shared session)."""
+    out = []
+    for part in text.split(","):
+        shared = part.strip().endswith("s")
+        out.append((_ints(part.strip().rstrip("s"))[0], shared))
+    return out
 
 
 def _ints(text: str) -> list[int]:
@@ -389,14 +407,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--no-agents", action="store_true", help="only the bare baseline rows")
     p.add_argument(
-        "--per-process", type=_ints, default=[1], metavar="K,...",
+        "--per-process", type=_groupings, default=[(1, False)], metavar="K[s],...",
         help="agents per worker process (comma list; 1: one process per agent, as the "
-        "demo runs them; K > 1: tools/bench/_agentbench_multi.py, K agents on threads)",
+        "demo runs them; K > 1: tools/bench/_agentbench_multi.py, K agents on threads, "
+        "each with its own Zenoh session; Ks: the K sharing one session)",
     )
     p.add_argument(
         "--rt-priority", type=_ints, default=[0], metavar="P,...",
         help="the agents' loop threads' SCHED_FIFO priority (fleet agent --rt-priority; "
         "comma list, each a row of its own, side by side; 0: normal scheduling)",
+    )
+    p.add_argument(
+        "--switch-interval", type=float, default=0.0, metavar="S",
+        help="K > 1 rows: the workers' GIL switch interval (sys.setswitchinterval; "
+        "default Python's 5 ms)",
+    )
+    p.add_argument(
+        "--threads-rt", type=int, default=0, metavar="P",
+        help="K > 1 rows: every thread of a worker SCHED_FIFO at P, Zenoh's included "
+        "(the loops at --rt-priority above it)",
     )
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
@@ -417,14 +446,19 @@ def main(argv: list[str] | None = None) -> int:
                 }[args.baseline]
                 kinds = [BARE_KINDS[x] for x in subs] + (
                     [] if args.no_agents
-                    else [f"agents/{k}/{rt}" for k in args.per_process for rt in args.rt_priority])
+                    else [f"agents/{k}/{int(sh)}/{rt}"
+                          for k, sh in args.per_process for rt in args.rt_priority])
                 by_kind = {v: k for k, v in BARE_KINDS.items()}
                 for kind in kinds:
                     c.log(f"{kind}, {n} at {rate:g} Hz")
                     try:
                         if kind.startswith("agents/"):
-                            k, rt = (int(x) for x in kind.split("/")[1:])
-                            rows.append(run_agents(n, rate, args.duration, args.settle, k, rt))
+                            k, sh, rt = (int(x) for x in kind.split("/")[1:])
+                            extra = (("--switch-interval", str(args.switch_interval))
+                                     if args.switch_interval else ()) + (
+                                ("--threads-rt", str(args.threads_rt)) if args.threads_rt else ())
+                            rows.append(run_agents(n, rate, args.duration, args.settle, k, rt,
+                                                   bool(sh), extra))
                         else:
                             rows.append(
                                 run_bare(n, rate, args.duration, args.settle, by_kind[kind])
