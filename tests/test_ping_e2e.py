@@ -72,7 +72,7 @@ def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
     """The paper's physical experiment (77, 63, 68, 82 ms) with ``arming = "strict"``.
 
     In "clock" mode (one host: the clocks agree) each direction's delay comes back from
-    netem within a millisecond, and k1 = 1, k2 = 1.4 are judged safe. The default "rtt"
+    netem within a millisecond or two, and k1 = 1, k2 = 1.4 are judged safe. The default "rtt"
     reading takes the whole round trip (~160 ms) as the one-way delay: with the sampling
     period on top, that is over this fleet's exact margin, so the conservative reading
     says unsafe (exit 3) - which is why the mode is a choice.
@@ -100,7 +100,9 @@ def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
     assert len(report["links"]) == len(cfg.directed_links())
     for row in report["links"]:
         want_ms = row["configured_delay_s"] * 1e3
-        assert want_ms <= row["one_way_stats_ms"]["median"] < want_ms + 1.0, row
+        # the proxy and two Zenoh hops add a few tenths of a ms; a loaded CI runner once
+        # added 1.24 ms to a whole survey's median, so 2 ms
+        assert want_ms <= row["one_way_stats_ms"]["median"] < want_ms + 2.0, row
         assert row["processing_ms"] > 0.0  # the receiving agent's own step time
         assert row["sampling_ms"] == 20.0
         assert row["lost"] == 0
