@@ -184,7 +184,12 @@ class Agent:
     the agent release an e-stop it finds engaged at start. ``log_path``: write every
     control tick's inputs and outputs there (:mod:`fleet.agent_log`), for ``fleet replay
     --check``. ``rt_priority``: the loop thread's ``SCHED_FIFO`` priority
-    (:mod:`fleet.realtime`; 0, normal scheduling).
+    (:mod:`fleet.realtime`; 0, normal scheduling). ``states_at_tick``: take the
+    in-neighbours' States from a ring at each tick, like the poses, instead of on
+    Zenoh's thread as they arrive: the controller sees the same States at the same
+    tick, a Zenoh thread no longer takes the GIL for each, and the diag's
+    ``latency_ms`` becomes the age at the tick (for a computer emulating many robots,
+    docs/scaling.md).
     """
 
     def __init__(
@@ -200,6 +205,7 @@ class Agent:
         release_estop: bool = False,
         log_path: str | Path | None = None,
         rt_priority: int = 0,
+        states_at_tick: bool = False,
     ) -> None:
         robots = {r.id: r for r in cfg.robots}
         if robot_id not in robots:
@@ -226,6 +232,7 @@ class Agent:
             raise FleetError(f"[safety]: {exc}") from None
         self.release_estop = release_estop
         self.rt_priority = check_priority(rt_priority)
+        self.states_at_tick = states_at_tick
         self.scheduling: tuple[str, int] = ("other", 0)  # the loop thread's, once running
         self.log_path = None if log_path is None else Path(log_path)
         self.log: AgentLog | None = None  # open while running, with log_path
@@ -257,6 +264,7 @@ class Agent:
         self._clock_sync: ClockSync | None = None
         self._bus: Bus | None = None
         self._poses: StatePoll | None = None
+        self._states: StatePoll | None = None  # states_at_tick
         # The fleet clock: the wall clock read once, at start, then carried on by the
         # monotonic clock (module doc, "Clocks").
         self._wall_minus_mono_ns = wall_minus_monotonic_ns(self.wall_ns)
@@ -434,7 +442,12 @@ class Agent:
             bus.open()
             self._bus = bus
             ids = frozenset(self.cfg.robot_ids)
-            bus.subscribe_states(self._on_state, ids, senders=self.links)
+            if self.states_at_tick:
+                self._states = bus.poll_states(
+                    self._on_state, ids, capacity=8, kind="state", senders=self.links
+                )
+            else:
+                bus.subscribe_states(self._on_state, ids, senders=self.links)
             # everyone's poses: drained by the loop once a tick (Bus.poll_states), 4
             # ticks' worth of room for every robot
             self._poses = bus.poll_states(
@@ -780,6 +793,8 @@ class _Loop:
         now = time.monotonic()
         est = None if not self.estimator.initialized else self.estimator.estimate_xy(now)
         reason = self.motor_reason(now)
+        if a._states is not None:
+            a._states.drain()
         if a._poses is not None:
             a._poses.drain()
         seen = a._snapshot()

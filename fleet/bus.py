@@ -120,16 +120,19 @@ def _direct(fn: Callable[[Any], object]) -> Any:
 class StatePoll:
     """A polled State subscription (:meth:`Bus.poll_states`)."""
 
-    def __init__(self, subscriber: Any, on_sample: Callable[[zenoh.Sample], None]) -> None:
-        self._subscriber = subscriber
+    def __init__(
+        self, subscribers: Sequence[Any], on_sample: Callable[[zenoh.Sample], None]
+    ) -> None:
+        self._subscribers = subscribers
         self._on_sample = on_sample
 
     def drain(self) -> int:
-        """Handle every sample waiting, oldest first; how many there were."""
+        """Handle every sample waiting, oldest first (per key); how many there were."""
         n = 0
-        while (sample := self._subscriber.try_recv()) is not None:
-            self._on_sample(sample)
-            n += 1
+        for sub in self._subscribers:
+            while (sample := sub.try_recv()) is not None:
+                self._on_sample(sample)
+                n += 1
         return n
 
 
@@ -598,9 +601,11 @@ class Bus:
         *,
         capacity: int,
         kind: Literal["state", "pose"] = "pose",
+        senders: Iterable[str] | None = None,
     ) -> StatePoll:
-        """As :meth:`subscribe_states` (every sender, this robot's own skipped), but the
-        samples wait in a ring of ``capacity`` (the oldest overwritten) until
+        """As :meth:`subscribe_states` (every sender or ``senders``, this robot's own
+        skipped), but the samples wait in a ring of ``capacity`` per key (the oldest
+        overwritten) until
         :meth:`StatePoll.drain` runs ``callback`` on them, on the caller's thread.
 
         Why: a callback runs on a Zenoh thread, which must take the GIL from the
@@ -611,12 +616,14 @@ class Bus:
         tick. For data where only the latest matters and a tick's wait is nothing.
         """
         on_sample = self._state_handler(callback, known_ids, False, kind)
-        (key,) = self._state_keys(None, kind)
-        sub = self._open_session().declare_subscriber(
-            key, zenoh.handlers.RingChannel(capacity), allowed_origin=self._origin(False)
-        )
-        self._declared.append(sub)
-        return StatePoll(sub, on_sample)
+        subs = [
+            self._open_session().declare_subscriber(
+                key, zenoh.handlers.RingChannel(capacity), allowed_origin=self._origin(False)
+            )
+            for key in self._state_keys(senders, kind)
+        ]
+        self._declared.extend(subs)
+        return StatePoll(subs, on_sample)
 
     def _origin(self, include_self: bool) -> Any:
         # This robot's own publications are skipped anyway; REMOTE spares their local

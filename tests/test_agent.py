@@ -49,7 +49,9 @@ def _config(robots: dict[str, tuple[tuple[float, float], tuple[float, float]]]) 
 
 
 class _Fleet:
-    def __init__(self, cfg: FleetConfig, emu: FleetEmulator, shared: bool = False) -> None:
+    def __init__(
+        self, cfg: FleetConfig, emu: FleetEmulator, shared: bool = False, at_tick: bool = False
+    ) -> None:
         self.cfg = cfg
         self.emu = emu
         devices = emu.devices()
@@ -69,6 +71,7 @@ class _Fleet:
                 uwb_url=devices[r.id]["uwb"],
                 zenoh=None if self.session else _zconf(ports[i], ports[:i]),
                 session=self.session,
+                states_at_tick=at_tick,
             )
             self.stops[r.id] = threading.Event()
 
@@ -106,6 +109,7 @@ class _Fleet:
 def _fleet(
     robots: dict[str, tuple[tuple[float, float], tuple[float, float]]],
     shared: bool = False,
+    at_tick: bool = False,
 ) -> Iterator[_Fleet]:
     threads_before = set(threading.enumerate())
     cfg = _config(robots)
@@ -119,7 +123,7 @@ def _fleet(
     assert device_dir is not None
     fleet: _Fleet | None = None
     try:
-        fleet = _Fleet(cfg, emu, shared)
+        fleet = _Fleet(cfg, emu, shared, at_tick)
         fleet.start()
         yield fleet
     finally:
@@ -191,12 +195,13 @@ def test_three_agents_converge_to_formation() -> None:
 
 
 @pytest.mark.timeout(60)
-def test_agents_sharing_one_session_drive_on_each_others_states() -> None:
+@pytest.mark.parametrize("at_tick", [False, True])
+def test_agents_sharing_one_session_drive_on_each_others_states(at_tick: bool) -> None:
     """Two agents of one process on one Zenoh session (an emulating host's setup,
     docs/scaling.md): their States and poses are delivered inside the process, and
-    both drive on them."""
+    both drive on them; also with the States taken from a ring at each tick."""
     robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
-    with _fleet(robots, shared=True) as fleet:
+    with _fleet(robots, shared=True, at_tick=at_tick) as fleet:
         assert _wait(lambda: all(not a.stats.stopped for a in fleet.agents.values()), 10.0)
         time.sleep(0.5)
         for a in fleet.agents.values():

@@ -16,7 +16,8 @@ the interpreter's GIL switch interval (5 ms by default: a loop that wakes while 
 agent's thread computes may wait that long). ``--threads-rt P``: every thread of the
 process, Zenoh's and the serial readers' included, ``SCHED_FIFO`` at P (the loops at
 ``--rt-priority``, above it), so that no thread holding the GIL is preempted by the
-emulator or another process's normal threads.
+emulator or another process's normal threads. ``--states-at-tick``: the agents take
+their neighbours' States from a ring at each tick (``Agent(states_at_tick=True)``).
 
 SIGUSR1 clears every agent's timing records (``Agent.reset_timing``) from a helper
 thread; SIGINT/SIGTERM stop them all. At exit one JSON line on stdout:
@@ -50,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--shared-session", action="store_true", help="one session for all")
     p.add_argument("--switch-interval", type=float, default=0.0, help="sys.setswitchinterval")
     p.add_argument("--threads-rt", type=int, default=0, help="every thread SCHED_FIFO at P")
+    p.add_argument("--states-at-tick", action="store_true", help="Agent(states_at_tick=True)")
     args = p.parse_args(argv)
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
@@ -64,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     agents = [
         Agent(cfg, s["robot"], motor_url=s["motor"], uwb_url=s["uwb"],
               zenoh=None if session else isolated_config([s["listen"]], s.get("connect", [])),
-              session=session, rt_priority=args.rt_priority)
+              session=session, rt_priority=args.rt_priority,
+              states_at_tick=args.states_at_tick)
         for s in specs
     ]
     stop = threading.Event()

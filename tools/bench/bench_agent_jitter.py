@@ -427,6 +427,11 @@ def main(argv: list[str] | None = None) -> int:
         help="K > 1 rows: every thread of a worker SCHED_FIFO at P, Zenoh's included "
         "(the loops at --rt-priority above it)",
     )
+    p.add_argument(
+        "--states-at-tick", action="store_true",
+        help="K > 1 rows: the agents take their neighbours' States from a ring at each "
+        "tick (Agent(states_at_tick=True)) instead of on Zenoh's threads",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
     args = p.parse_args(argv)
@@ -456,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
                             k, sh, rt = (int(x) for x in kind.split("/")[1:])
                             extra = (("--switch-interval", str(args.switch_interval))
                                      if args.switch_interval else ()) + (
-                                ("--threads-rt", str(args.threads_rt)) if args.threads_rt else ())
+                                ("--threads-rt", str(args.threads_rt)) if args.threads_rt else ()
+                            ) + (("--states-at-tick",) if args.states_at_tick else ())
                             rows.append(run_agents(n, rate, args.duration, args.settle, k, rt,
                                                    bool(sh), extra))
                         else:
