@@ -88,7 +88,9 @@ def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
         pings["clock"] = _ping(fleet, "--delay-estimate", "clock")
         pings["rtt"] = _ping(fleet, "--no-suggest")
 
-    summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=15.0, console=_quiet(),
+    # strict arming starts the fleet only after the survey's verdict: 15 s left a slow
+    # machine too little time to converge once
+    summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=20.0, console=_quiet(),
                        on_ready=on_ready)
     clock = pings["clock"]
     assert clock.returncode == 0, clock.stderr

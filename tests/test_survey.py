@@ -112,12 +112,27 @@ def survey_pair(
             (thing.stop if isinstance(thing, Proxy | SurveyResponder) else thing.close)()
 
 
+@pytest.fixture(scope="module")
+def path_ms() -> float:
+    """The path's own one-way latency, measured alongside: the proxy with no delay and
+    two Zenoh hops (median, ms). It is a few tenths of a ms on a quiet machine and has
+    reached a whole ms on a busy one, so the tests below judge what netem adds, within
+    a millisecond, on top of it."""
+    none = Impairment(delay_ms=0.0)
+    with survey_pair(none, none) as pair:
+        answers, _ = pair.survey(SurveyRequest(samples=20, warmup_s=0.1))
+    row = link_report(answers["r2"].links["r1"], "clock", 20.0, 0.0)
+    median = float(row["one_way_stats_ms"]["median"])
+    assert 0.0 < median < 5.0, row
+    return median
+
+
 def _cfg(delay: float) -> Any:
     return parse_config(PAIR_TOML.format(delay=delay), "pair.toml")
 
 
 @pytest.mark.parametrize("delay_ms", [10.0, 40.0, 80.0])
-def test_symmetric_links_measured_within_a_millisecond(delay_ms: float) -> None:
+def test_symmetric_links_measured_within_a_millisecond(delay_ms: float, path_ms: float) -> None:
     imp = Impairment(delay_ms=delay_ms)
     with survey_pair(imp, imp) as pair:
         answers, failures = pair.survey(SurveyRequest(samples=10, warmup_s=0.1))
@@ -128,9 +143,8 @@ def test_symmetric_links_measured_within_a_millisecond(delay_ms: float) -> None:
         assert report["delay_estimate"] == mode
         for row in report["links"]:
             assert row["samples"] == 10 and row["lost"] == 0
-            # proxy + two Zenoh hops add a few tenths of a ms per direction
-            assert delay_ms <= row["one_way_stats_ms"]["median"] < delay_ms + 1.0, row
-            assert 2 * delay_ms <= row["rtt_ms"]["median"] < 2 * delay_ms + 2.0, row
+            assert delay_ms <= row["one_way_stats_ms"]["median"] < delay_ms + path_ms + 1.0, row
+            assert 2 * delay_ms <= row["rtt_ms"]["median"] < 2 * (delay_ms + path_ms + 1.0), row
             assert abs(row["offset_ms"]) < 1.0, row  # one host, one clock
             assert row["sampling_ms"] == 20.0 and row["processing_ms"] == PROCESSING_MS
             want = {"rtt": row["rtt_ms"]["max"], "half_rtt": row["rtt_ms"]["max"] / 2,
@@ -142,7 +156,7 @@ def test_symmetric_links_measured_within_a_millisecond(delay_ms: float) -> None:
             )
 
 
-def test_asymmetric_pair_clock_mode_sees_each_direction() -> None:
+def test_asymmetric_pair_clock_mode_sees_each_direction(path_ms: float) -> None:
     """10 ms r2 -> r1, 40 ms r1 -> r2. On one host the clocks agree, so "clock" gets each
     direction; the RTT-based modes can only see the mean (25 ms) and say so."""
     with survey_pair(Impairment(delay_ms=10.0), Impairment(delay_ms=40.0)) as pair:
@@ -150,14 +164,15 @@ def test_asymmetric_pair_clock_mode_sees_each_direction() -> None:
     assert failures == {}
     cfg = _cfg(0.025)
     clock = {(r["from"], r["to"]): r for r in ping_report(cfg, answers, "clock")["links"]}
-    assert 40.0 <= clock[("r1", "r2")]["one_way_stats_ms"]["median"] < 41.0
-    assert 10.0 <= clock[("r2", "r1")]["one_way_stats_ms"]["median"] < 11.0
+    top = path_ms + 1.0
+    assert 40.0 <= clock[("r1", "r2")]["one_way_stats_ms"]["median"] < 40.0 + top
+    assert 10.0 <= clock[("r2", "r1")]["one_way_stats_ms"]["median"] < 10.0 + top
     # and the other direction of each exchange (the query's way) is the other delay
-    assert 10.0 <= clock[("r1", "r2")]["forward_ms"]["median"] < 11.0
+    assert 10.0 <= clock[("r1", "r2")]["forward_ms"]["median"] < 10.0 + top
     half = ping_report(cfg, answers, "half_rtt")
     assert half["delay_estimate"] == "half_rtt"
     for row in half["links"]:
-        assert 25.0 <= row["one_way_stats_ms"]["median"] < 26.0, row
+        assert 25.0 <= row["one_way_stats_ms"]["median"] < 25.0 + top, row
         assert row["forward_ms"] is None
         # NTP reads the asymmetry as a clock offset of half of it (15 ms)
         assert abs(abs(row["offset_ms"]) - 15.0) < 1.0, row
@@ -185,7 +200,9 @@ def test_jitter_is_bracketed_by_max_and_p99() -> None:
 
 
 @pytest.mark.parametrize("offset_s", [2.0, -2.0])
-def test_clock_offset_is_estimated_and_one_way_stays_right(offset_s: float) -> None:
+def test_clock_offset_is_estimated_and_one_way_stays_right(
+    offset_s: float, path_ms: float
+) -> None:
     """r2's clock runs ``offset_s`` off (a robot without NTP). RTT-based one-way delays
     and the offsets are right to a millisecond; "clock" mode warns that the clocks
     disagree and refuses the negative one-way delay the offset makes."""
@@ -200,7 +217,7 @@ def test_clock_offset_is_estimated_and_one_way_stays_right(offset_s: float) -> N
     assert abs(rows[("r1", "r2")]["offset_ms"] + offset_s * 1e3) < 1.0
     assert abs(rows[("r2", "r1")]["offset_ms"] - offset_s * 1e3) < 1.0
     for row in rows.values():
-        assert 30.0 <= row["one_way_stats_ms"]["median"] < 31.0, row
+        assert 30.0 <= row["one_way_stats_ms"]["median"] < 30.0 + path_ms + 1.0, row
     assert report["warnings"] == []
     with pytest.raises(SurveyError, match="clocks are not synchronised"):
         ping_report(cfg, answers, "clock")

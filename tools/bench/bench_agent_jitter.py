@@ -228,6 +228,7 @@ def run_agents(
             "loops": final[r]["loop"]["loops"],
             "overruns": final[r]["loop"]["overruns"],
             "driving": final[r]["safety"]["driving"],
+            "hold_reason": final[r]["safety"]["reason"],
             "diag_age_at_end_s": (end_ns - final[r]["t_ns"]) / 1e9,
             "safety_stops": final[r]["safety"]["stops"],
         }
@@ -333,7 +334,10 @@ def render(rows: list[dict[str, Any]]) -> bool:
         emu = f"{cpu['emulator_cores']:.2f}" if r["kind"].startswith("agents") else "—"
         note = ""
         if r["kind"].startswith("agents") and r["driving_at_end"] < r["robots"]:
-            note = f"  ({r['driving_at_end']}/{r['robots']} driving at the end)"
+            reasons = sorted({p["hold_reason"].split(":")[0] for p in r["per_process"]
+                              if not p["driving"]})
+            note = (f"  ({r['driving_at_end']}/{r['robots']} driving at the end; "
+                    f"holding: {', '.join(reasons)})")
         if r.get("exited_early"):
             note += f"  ({r['exited_early']} exited during the window)"
         if r.get("multi_options"):
