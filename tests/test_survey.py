@@ -112,19 +112,31 @@ def survey_pair(
             (thing.stop if isinstance(thing, Proxy | SurveyResponder) else thing.close)()
 
 
+@dataclass
+class PathLatency:
+    back_ms: float  # the reply's way (one_way in "clock" mode)
+    forward_ms: float  # the query's way: it also holds part of session.get() (fleet.bus)
+
+
 @pytest.fixture(scope="module")
-def path_ms() -> float:
+def path() -> PathLatency:
     """The path's own one-way latency, measured alongside: the proxy with no delay and
-    two Zenoh hops (median, ms). It is a few tenths of a ms on a quiet machine and has
+    two Zenoh hops (medians, ms). It is a few tenths of a ms on a quiet machine and has
     reached a whole ms on a busy one, so the tests below judge what netem adds, within
     a millisecond, on top of it."""
     none = Impairment(delay_ms=0.0)
     with survey_pair(none, none) as pair:
         answers, _ = pair.survey(SurveyRequest(samples=20, warmup_s=0.1))
     row = link_report(answers["r2"].links["r1"], "clock", 20.0, 0.0)
-    median = float(row["one_way_stats_ms"]["median"])
-    assert 0.0 < median < 5.0, row
-    return median
+    out = PathLatency(row["one_way_stats_ms"]["median"], row["forward_ms"]["median"])
+    assert 0.0 < out.back_ms < 5.0 and 0.0 < out.forward_ms < 5.0, row
+    return out
+
+
+@pytest.fixture(scope="module")
+def path_ms(path: PathLatency) -> float:
+    """Either way's path latency, the larger (for the modes that mix both ways)."""
+    return max(path.back_ms, path.forward_ms)
 
 
 def _cfg(delay: float) -> Any:
@@ -156,7 +168,7 @@ def test_symmetric_links_measured_within_a_millisecond(delay_ms: float, path_ms:
             )
 
 
-def test_asymmetric_pair_clock_mode_sees_each_direction(path_ms: float) -> None:
+def test_asymmetric_pair_clock_mode_sees_each_direction(path: PathLatency) -> None:
     """10 ms r2 -> r1, 40 ms r1 -> r2. On one host the clocks agree, so "clock" gets each
     direction; the RTT-based modes can only see the mean (25 ms) and say so."""
     with survey_pair(Impairment(delay_ms=10.0), Impairment(delay_ms=40.0)) as pair:
@@ -164,11 +176,11 @@ def test_asymmetric_pair_clock_mode_sees_each_direction(path_ms: float) -> None:
     assert failures == {}
     cfg = _cfg(0.025)
     clock = {(r["from"], r["to"]): r for r in ping_report(cfg, answers, "clock")["links"]}
-    top = path_ms + 1.0
-    assert 40.0 <= clock[("r1", "r2")]["one_way_stats_ms"]["median"] < 40.0 + top
-    assert 10.0 <= clock[("r2", "r1")]["one_way_stats_ms"]["median"] < 10.0 + top
+    top = max(path.back_ms, path.forward_ms) + 1.0
+    assert 40.0 <= clock[("r1", "r2")]["one_way_stats_ms"]["median"] < 40.0 + path.back_ms + 1
+    assert 10.0 <= clock[("r2", "r1")]["one_way_stats_ms"]["median"] < 10.0 + path.back_ms + 1
     # and the other direction of each exchange (the query's way) is the other delay
-    assert 10.0 <= clock[("r1", "r2")]["forward_ms"]["median"] < 10.0 + top
+    assert 10.0 <= clock[("r1", "r2")]["forward_ms"]["median"] < 10.0 + path.forward_ms + 1
     half = ping_report(cfg, answers, "half_rtt")
     assert half["delay_estimate"] == "half_rtt"
     for row in half["links"]:
