@@ -652,6 +652,8 @@ class _Loop:
         self.pose_flags: tuple[bool, int] | None = None  # (ready, go_ns) of the last pose
         self.pose_sent: tuple[float, float, float, float, float] | None = None  # t, x, v
         self.pose_heartbeat_s = min(POSE_HEARTBEAT_S, agent.safety.neighbour_stale_s / 2)
+        # a quarter tick's slack: a 10 Hz cap at 50 Hz is every 5th tick, not 6th
+        self.pose_gap_s = 1.0 / POSE_RATE_HZ - 0.25 * agent.period_s
         self.seq = 0
         self.diag_seq = 0
 
@@ -774,17 +776,13 @@ class _Loop:
         # the start: with N agents, N^2 full-rate messages, which kept a 16-agent
         # 100 Hz fleet on a 2-core machine too busy ever to become ready.)
         flags = (state.ready, state.go_ns)
-        if (not self.armed and flags != self.pose_flags) or self.pose_due(now, est):
+        due = pose_due(self.pose_sent, now, est, self.pose_heartbeat_s, self.pose_gap_s)
+        if (not self.armed and flags != self.pose_flags) or due:
             self.bus.publish_state(state, pose=True)
             self.pose_flags = flags
             self.pose_sent = (now, est[0], est[1], est[2], est[3])
             a.stats.poses += 1
         a.stats.published += 1
-
-    def pose_due(self, now: float, est: tuple[float, float, float, float]) -> bool:
-        # a quarter tick's slack: a 10 Hz cap at 50 Hz is every 5th tick, not 6th
-        gap = 1.0 / POSE_RATE_HZ - 0.25 * self.a.period_s
-        return pose_due(self.pose_sent, now, est, self.pose_heartbeat_s, gap)
 
     def _step(self) -> None:
         a, sf = self.a, self.a.safety

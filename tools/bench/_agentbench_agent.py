@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import signal
 import struct
 import sys
 import threading
@@ -37,6 +36,7 @@ import time
 from typing import Any
 
 import zenoh
+from _agentbench_common import worker_signals
 
 from fleet.agent import Agent
 from fleet.config import load_config
@@ -139,29 +139,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.raw_listen
         else None
     )
-    stop = threading.Event()
-    reset = threading.Event()
     resets = [0]
 
-    def resetter() -> None:
-        while not stop.is_set():
-            if reset.wait(0.2):
-                reset.clear()
-                _reset_agent(agent)
-                if raw is not None:
-                    raw.reset()
-                resets[0] += 1
+    def reset() -> None:
+        _reset_agent(agent)
+        if raw is not None:
+            raw.reset()
+        resets[0] += 1
 
-    def on_stop(signum: int, frame: object) -> None:
-        stop.set()
-
-    def on_usr1(signum: int, frame: object) -> None:
-        reset.set()
-
-    signal.signal(signal.SIGINT, on_stop)
-    signal.signal(signal.SIGTERM, on_stop)
-    signal.signal(signal.SIGUSR1, on_usr1)
-    threading.Thread(target=resetter, name="bench-reset", daemon=True).start()
+    stop = worker_signals(reset)
     if raw is not None:
         raw.start()
     t0 = time.monotonic()

@@ -29,13 +29,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
 import threading
 import time
 from typing import Any
 
 import zenoh
+from _agentbench_common import worker_signals
 
 from fleet.agent import Agent
 from fleet.bus import isolated_config
@@ -70,9 +70,13 @@ def main(argv: list[str] | None = None) -> int:
               states_at_tick=args.states_at_tick)
         for s in specs
     ]
-    stop = threading.Event()
-    reset = threading.Event()
     errors: dict[str, str] = {}
+
+    def reset() -> None:
+        for agent in agents:
+            agent.reset_timing()
+
+    stop = worker_signals(reset)
 
     def run(agent: Agent) -> None:
         try:
@@ -81,23 +85,6 @@ def main(argv: list[str] | None = None) -> int:
             errors[agent.robot_id] = f"{type(exc).__name__}: {exc}"
             print(f"{agent.robot_id}: agent.run failed: {exc}", file=sys.stderr, flush=True)
 
-    def resetter() -> None:
-        while not stop.is_set():
-            if reset.wait(0.2):
-                reset.clear()
-                for agent in agents:
-                    agent.reset_timing()
-
-    def on_stop(signum: int, frame: object) -> None:
-        stop.set()
-
-    def on_usr1(signum: int, frame: object) -> None:
-        reset.set()
-
-    signal.signal(signal.SIGINT, on_stop)
-    signal.signal(signal.SIGTERM, on_stop)
-    signal.signal(signal.SIGUSR1, on_usr1)
-    threading.Thread(target=resetter, name="bench-reset", daemon=True).start()
     t0 = time.monotonic()
     threads = [threading.Thread(target=run, args=(a,), name=f"agent {a.robot_id}")
                for a in agents]

@@ -376,6 +376,18 @@ def render(rows: list[dict[str, Any]]) -> bool:
     return ok
 
 
+def _multi_options(args: argparse.Namespace) -> tuple[str, ...]:
+    """The K > 1 workers' options (tools/bench/_agentbench_multi.py) from ours."""
+    out: list[str] = []
+    if args.switch_interval:
+        out += ["--switch-interval", str(args.switch_interval)]
+    if args.threads_rt:
+        out += ["--threads-rt", str(args.threads_rt)]
+    if args.states_at_tick:
+        out.append("--states-at-tick")
+    return tuple(out)
+
+
 def _groupings(text: str) -> list[tuple[int, bool]]:
     """``1,4,8s`` -> [(1, False), (4, False), (8, True)] (``s``: one shared session)."""
     out = []
@@ -463,12 +475,8 @@ def main(argv: list[str] | None = None) -> int:
                     try:
                         if kind.startswith("agents/"):
                             k, sh, rt = (int(x) for x in kind.split("/")[1:])
-                            extra = (("--switch-interval", str(args.switch_interval))
-                                     if args.switch_interval else ()) + (
-                                ("--threads-rt", str(args.threads_rt)) if args.threads_rt else ()
-                            ) + (("--states-at-tick",) if args.states_at_tick else ())
                             rows.append(run_agents(n, rate, args.duration, args.settle, k, rt,
-                                                   bool(sh), extra))
+                                                   bool(sh), _multi_options(args)))
                         else:
                             rows.append(
                                 run_bare(n, rate, args.duration, args.settle, by_kind[kind])
