@@ -64,6 +64,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,6 +112,8 @@ POSE_TOLERANCE_M = 0.02
 POSE_HEARTBEAT_S = 0.25
 TIMING_WINDOW_S = 60.0
 PROCESSING_WINDOW_S = 10.0
+# a stop slower than this is logged step by step (fleet demo kills at STOP_TIMEOUT_S)
+SLOW_STOP_S = 2.0
 
 # Hold reasons (the part before ":" in AgentStats.stop_reason; counted in reasons).
 ESTOP = "estop"
@@ -468,28 +471,44 @@ class Agent:
             finished = _Loop(self, motor, poller, bus, info).run(stop, duration_s)
             estop = not finished
         finally:
-            if self._clock_sync is not None:
-                self._clock_sync.stop()
-            if self._survey is not None:
-                self._survey.stop()
-            self.margin.stop()
+            # Every helper told to stop first, so their waits (a ping's timeout, a survey's
+            # window) run together, and the wheels and the log do not wait for them.
+            helpers = [h for h in (self._clock_sync, self._survey, self.margin) if h is not None]
+            for helper in helpers:
+                helper.stop(wait=False)
             if motor is not None:
                 self._stop_motor(motor, estop)
             self.stats.stopped = True
-            for closer in (
-                self.log.close if self.log is not None else None,
-                poller.stop if poller is not None else None,
-                tag.close if tag is not None else None,
-                bus.close if bus is not None else None,
-                motor.close if motor is not None else None,
-            ):
-                if closer is not None:
-                    try:
-                        closer()
-                    except Exception:  # keep closing the rest
-                        log.exception("%s: closing failed", self.robot_id)
+            self._close_all(
+                ("log", self.log.close if self.log is not None else None),
+                *((type(h).__name__, h.stop) for h in helpers),
+                ("uwb poller", poller.stop if poller is not None else None),
+                ("uwb tag", tag.close if tag is not None else None),
+                ("bus", bus.close if bus is not None else None),
+                ("motor board", motor.close if motor is not None else None),
+            )
             if self.rt_priority:
                 make_thread_normal()  # the caller's thread goes on as it came
+
+    def _close_all(self, *closers: tuple[str, Callable[[], object] | None]) -> None:
+        """Run every closer, in order, through errors; a stop slower than
+        ``SLOW_STOP_S`` is logged with its slowest steps (a supervisor that gives up
+        waiting kills the agent, and what was not finished is lost)."""
+        took: list[tuple[float, str]] = []
+        started = time.monotonic()
+        for name, closer in closers:
+            if closer is None:
+                continue
+            t0 = time.monotonic()
+            try:
+                closer()
+            except Exception:  # keep closing the rest
+                log.exception("%s: closing the %s failed", self.robot_id, name)
+            took.append((time.monotonic() - t0, name))
+        total = time.monotonic() - started
+        if total > SLOW_STOP_S:
+            slowest = ", ".join(f"{n} {t:.1f} s" for t, n in sorted(took, reverse=True)[:3])
+            log.warning("%s: closing took %.1f s (%s)", self.robot_id, total, slowest)
 
     def _check_estop(self, motor: MotorBoard) -> None:
         status = motor.heartbeat()

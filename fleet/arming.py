@@ -172,8 +172,11 @@ class MarginWatch:
         self._thread.start()
         return self
 
-    def stop(self) -> None:
+    def stop(self, wait: bool = True) -> None:
+        """Stop checking; ``wait``: for the thread, and let the worker process go."""
         self._stop.set()
+        if not wait:
+            return
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         if self._pool is not None:

@@ -135,9 +135,10 @@ class ClockSync:
             self._threads.append(t)
         return self
 
-    def stop(self) -> None:
+    def stop(self, wait: bool = True) -> None:
+        """Stop the exchanges; ``wait``: for the threads (each within a ping's timeout)."""
         self._stop.set()
-        for t in self._threads:
+        for t in self._threads if wait else ():
             t.join(self.timeout_s + 1.0)
 
     def estimate(self, peer: str) -> OffsetEstimate | None:

@@ -48,7 +48,7 @@ from fleet.formation import (
     summarize,
     velocity_spread,
 )
-from fleet.launch import LocalFleet
+from fleet.launch import STOP_TIMEOUT_S, LocalFleet
 from fleet.messages import State
 
 __all__ = ["DemoObserver", "run_demo", "simulate_like"]
@@ -505,6 +505,21 @@ def _print_summary(summary: dict[str, Any], err: Console) -> None:
             f"recording: {summary['mcap']} ({'?' if rec is None else rec.get('messages')} "
             f"messages, {'?' if drops is None else drops} dropped); agent logs in "
             f"{Path(summary['mcap']).parent / 'agents'}",
+            highlight=False,
+        )
+        unfinished = [r for r, v in (rec or {}).get("agent_logs", {}).items() if v is None]
+        if unfinished:
+            err.print(
+                f"[red]agent logs not finished[/] (no summary; readable up to the last "
+                f"flush): {', '.join(unfinished)}; see logs/agent-<id>.log",
+                highlight=False,
+            )
+    bad = {r: p["exit_code"] for r, p in summary["per_robot"].items() if p["exit_code"] != 0}
+    if bad:
+        err.print(
+            "[red]agents that did not exit cleanly[/] (exit code; -9: killed after "
+            f"{STOP_TIMEOUT_S:.0f} s): "
+            + ", ".join(f"{r} {c}" for r, c in bad.items()),
             highlight=False,
         )
     err.print(f"plot: {summary['plot']}   run: {summary['run_dir']}", highlight=False)

@@ -58,7 +58,7 @@ log = logging.getLogger(__name__)
 
 LOCALHOST = "127.0.0.1"
 _START_TIMEOUT_S = 30.0
-_STOP_TIMEOUT_S = 8.0
+STOP_TIMEOUT_S = 8.0
 
 # Fast reconnects: agents start together, so the first connect to a peer that does not
 # listen yet fails; Zenoh's default retry waits a second and more.
@@ -323,12 +323,12 @@ class LocalFleet:
                 if c.proc.poll() is None:
                     with contextlib.suppress(ProcessLookupError):
                         c.proc.send_signal(signal.SIGINT)
-            deadline = time.monotonic() + _STOP_TIMEOUT_S
+            deadline = time.monotonic() + STOP_TIMEOUT_S
             for c in group:
                 try:
                     c.proc.wait(max(0.1, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    log.warning("%s did not stop in %.0f s: killed", c.name, _STOP_TIMEOUT_S)
+                    log.warning("%s did not stop in %.0f s: killed", c.name, STOP_TIMEOUT_S)
                     c.proc.kill()
                     c.proc.wait()
                 codes[c.name] = c.proc.returncode
@@ -349,7 +349,7 @@ class LocalFleet:
         """The children's names: ``emulate``, ``netem``, ``agent-<id>``, ``record``."""
         return [c.name for c in self._children]
 
-    def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = _STOP_TIMEOUT_S,
+    def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = STOP_TIMEOUT_S,
              ) -> int | None:
         """Send ``sig`` to child ``name`` (a fault: SIGKILL by default) and wait for it
         to exit; its exit status (negative: the signal), None if it did not exit."""

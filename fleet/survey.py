@@ -178,11 +178,11 @@ class SurveyResponder:
         self.bus.declare_queryable(survey_key(self.bus.prefix, self.robot_id), self._on_query)
         return self
 
-    def stop(self) -> None:
-        """Abandon a running survey (its asker gets no reply) and wait for the worker."""
+    def stop(self, wait: bool = True) -> None:
+        """Abandon a running survey (its asker gets no reply); ``wait``: for the worker."""
         self._stop.set()
         worker = self._worker
-        if worker is not None:
+        if worker is not None and wait:
             worker.join(timeout=5.0)
 
     def _on_query(self, query: zenoh.Query) -> None:

@@ -447,3 +447,34 @@ def test_pose_is_due_when_the_extrapolation_is_off_or_old(
     due: bool,
 ) -> None:
     assert pose_due(last, now, est, heartbeat_s=0.25, min_gap_s=0.095) is due
+
+
+@pytest.mark.timeout(10)
+def test_closing_goes_on_through_an_error_and_names_a_slow_step(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The agent's shutdown runs every closer in order even when one raises, and a slow
+    shutdown is logged with its slowest step (what a killed agent's log would show)."""
+    import fleet.agent
+
+    monkeypatch.setattr(fleet.agent, "SLOW_STOP_S", 0.05)
+    cfg = _config({"r1": ((0, 0), (1, 1)), "r2": ((1, 0), (2, 1))})
+    # nothing is opened before run()
+    agent = Agent(cfg, "r1", motor_url="/dev/null", uwb_url="/dev/null", zenoh=zenoh.Config())
+    ran: list[str] = []
+
+    def broken() -> None:
+        ran.append("log")
+        raise OSError("disk gone")
+
+    def slow() -> None:
+        time.sleep(0.1)
+        ran.append("bus")
+
+    with caplog.at_level("INFO", logger="fleet.agent"):
+        agent._close_all(("log", broken), ("uwb tag", None), ("bus", slow),
+                         ("motor board", lambda: ran.append("motor")))
+    assert ran == ["log", "bus", "motor"]
+    assert any("closing the log failed" in r.getMessage() for r in caplog.records)
+    slow_line = [r.getMessage() for r in caplog.records if "closing took" in r.getMessage()]
+    assert len(slow_line) == 1 and "(bus 0.1 s" in slow_line[0], slow_line

@@ -41,7 +41,15 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, d
         capture_output=True, text=True, timeout=150,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    yield run_dir, json.loads(proc.stdout)
+    summary = json.loads(proc.stdout)
+    # every test here reads the agents' logs: an agent that did not finish its own is
+    # this fixture's failure, with its exit code and the end of its log
+    for rid, robot in summary["per_robot"].items():
+        agent_log = run_dir / "logs" / f"agent-{rid}.log"
+        tail = agent_log.read_text(errors="replace")[-1500:] if agent_log.exists() else ""
+        assert robot["exit_code"] == 0, (rid, robot["exit_code"], tail)
+        assert summary["recording"]["agent_logs"][rid] is not None, (rid, tail)
+    yield run_dir, summary
 
 
 def _read(path: Path) -> tuple[Any, list[tuple[Any, Any, Any]]]:
