@@ -76,6 +76,7 @@ from firmware_iface.errors import DeviceError, FirmwareError
 from firmware_iface.motor import MotorBoard, Received
 from firmware_iface.motor_messages import EncoderReport
 from firmware_iface.uwb import Reading, UwbPoller, UwbTag
+from fleet import gc_pauses
 from fleet.agent_log import AgentLog, agent_metadata
 from fleet.arming import MarginWatch
 from fleet.bus import Bus, StatePoll
@@ -192,7 +193,8 @@ class Agent:
     Zenoh's thread as they arrive: the controller sees the same States at the same
     tick, a Zenoh thread no longer takes the GIL for each, and the diag's
     ``latency_ms`` becomes the age at the tick (for a computer emulating many robots,
-    docs/scaling.md).
+    docs/scaling.md). ``freeze_gc``: before the loop starts, put everything alive into
+    the garbage collector's permanent generation (:mod:`fleet.gc_pauses`).
     """
 
     def __init__(
@@ -209,6 +211,7 @@ class Agent:
         log_path: str | Path | None = None,
         rt_priority: int = 0,
         states_at_tick: bool = False,
+        freeze_gc: bool = True,
     ) -> None:
         robots = {r.id: r for r in cfg.robots}
         if robot_id not in robots:
@@ -236,6 +239,7 @@ class Agent:
         self.release_estop = release_estop
         self.rt_priority = check_priority(rt_priority)
         self.states_at_tick = states_at_tick
+        self.freeze_gc = freeze_gc
         self.scheduling: tuple[str, int] = ("other", 0)  # the loop thread's, once running
         self.log_path = None if log_path is None else Path(log_path)
         self.log: AgentLog | None = None  # open while running, with log_path
@@ -468,7 +472,11 @@ class Agent:
             if self.margin.mode != "off":
                 bus.subscribe_diag(self.margin.on_diag)
                 self.margin.start()
-            finished = _Loop(self, motor, poller, bus, info).run(stop, duration_s)
+            loop = _Loop(self, motor, poller, bus, info)
+            gc_pauses.watch()
+            if self.freeze_gc:
+                gc_pauses.freeze()
+            finished = loop.run(stop, duration_s)
             estop = not finished
         finally:
             # Every helper told to stop first, so their waits (a ping's timeout, a survey's
@@ -596,6 +604,7 @@ class Agent:
                 "overruns": st.overruns,
                 "period_ms": percentiles_ms(periods, mean=True),
                 "jitter_ms": percentiles_ms(np.abs(periods - nominal)),
+                "gc": gc_pauses.summary(TIMING_WINDOW_S),
             },
             "neighbours": neighbours,
             "processing_ms": processing,

@@ -4,7 +4,8 @@ The agent publishes one diag message a second (a msgpack map, like the State)::
 
     {"id": "r1", "t_ns": ..., "seq": n, "rate_hz": 50.0, "window_s": 60.0,
      "loop": {"loops", "overruns", "period_ms": {"mean", "p50", "p99", "max"},
-              "jitter_ms": {"p50", "p99", "max"}},
+              "jitter_ms": {"p50", "p99", "max"},
+              "gc": {"count": [g0, g1, g2], "max_ms": [..], "total_ms", "frozen"}},
      "neighbours": {"r2": {"age_ms": .., "age_max_ms": .., "tau_ms": .., "latency_ms": ..,
                            "offset_ms": .., "rtt_ms": .., "states": n}},
      "processing_ms": {"p50", "p99", "max", "n"},
@@ -15,14 +16,16 @@ The agent publishes one diag message a second (a msgpack map, like the State)::
      "uwb": {"fixes", "rejected", "age_ms"}, "motor": {"reconnects", "errors", "age_ms"}}
 
 ``period_ms`` is the time between the starts of consecutive control steps; ``jitter_ms``
-is ``|period - 1/rate_hz|``. Both are over the last ``window_s`` seconds of loops (a ring
-buffer, so a long run stays bounded). ``age_ms`` is how old neighbour j's State was when
-the controller used it, averaged over the last second: the effective delay tau_ij the
-loop actually saw (transport + waiting for the next step), the quantity the stability
-verdict is about; ``latency_ms`` is publish-to-receipt on the receiver's clock after the
-clock offset is applied; ``tau_ms`` is ``age_max_ms`` plus the step time's p99, the
-link's effective delay for the online verdict (``margin``: :mod:`fleet.arming`).
-``processing_ms`` is the step time, sensing to wheel command, over the last 10 s.
+is ``|period - 1/rate_hz|``. Both are over the last ``window_s`` seconds of loops (a
+ring buffer, so a long run stays bounded); ``gc`` the garbage collections of the process
+in that window, which stop every thread of it (:mod:`fleet.gc_pauses`). ``age_ms`` is
+how old neighbour j's State was when the controller used it, averaged over the last
+second: the effective delay tau_ij the loop actually saw (transport + waiting for the
+next step), the quantity the stability verdict is about; ``latency_ms`` is
+publish-to-receipt on the receiver's clock after the clock offset is applied; ``tau_ms``
+is ``age_max_ms`` plus the step time's p99, the link's effective delay for the online
+verdict (``margin``: :mod:`fleet.arming`). ``processing_ms`` is the step time, sensing
+to wheel command, over the last 10 s.
 Values that were never measured are ``None``.
 """
 

@@ -184,6 +184,10 @@ def test_three_agents_converge_to_formation() -> None:
             assert a.stats.uwb_fixes > 10
             assert a.stats.encoder_reports > 100
             assert a.stats.overruns < a.stats.loops * 0.05
+        # what the process made while starting is frozen, and the diag shows the pauses
+        gc_diag = fleet.agents["r1"].diag(time.monotonic(), 0, {})["loop"]["gc"]
+        assert gc_diag["frozen"] > 10_000, gc_diag
+        assert len(gc_diag["count"]) == len(gc_diag["max_ms"]) == 3
         # The starts are 0.37 m RMS off the formation. Single UWB fixes are 7 cm noisy,
         # so a 0.1 m bound leaves room for the estimate's noise; a factor of 3 below the
         # start then still means the law, not the noise, did the work.

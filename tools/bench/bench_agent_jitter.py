@@ -179,6 +179,7 @@ def _spawn_groups(
 def run_agents(
     n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1,
     rt_priority: int = 0, shared: bool = False, multi_extra: tuple[str, ...] = (),
+    gc_freeze: bool = True,
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
@@ -188,11 +189,13 @@ def run_agents(
     observer: c.DiagObserver | None = None
     ids = [f"r{i + 1}" for i in range(n)]
     lifetime = 2 * START_BUDGET_S + settle_s + duration_s + 60.0  # the safety net
+    no_freeze = () if gc_freeze else ("--no-gc-freeze",)
     try:
         devices = c.start_emulator(group, cfg_path, lifetime + 60.0)
 
         def argv_for(i: int, port: int) -> list[str]:
-            return c.agent_argv(cfg_path, ids[i], devices, port, lifetime, rt_priority)
+            return c.agent_argv(cfg_path, ids[i], devices, port, lifetime, rt_priority,
+                                gc_freeze)
 
         t0 = time.monotonic()
         if per_process == 1:
@@ -201,7 +204,7 @@ def run_agents(
             restarts = 0
             procs, ports = _spawn_groups(group, cfg_path, ids, devices, per_process,
                                          lifetime, 60.0 + 10.0 * per_process, rt_priority,
-                                         shared, multi_extra)
+                                         shared, (*multi_extra, *no_freeze))
         c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
@@ -231,14 +234,17 @@ def run_agents(
             "hold_reason": final[r]["safety"]["reason"],
             "diag_age_at_end_s": (end_ns - final[r]["t_ns"]) / 1e9,
             "safety_stops": final[r]["safety"]["stops"],
+            "gc": final[r]["loop"].get("gc"),
         }
         for r in fresh
     ]
     return {
         "kind": ("agents" if per_process == 1 else f"agents/{per_process}")
         + ("s" if shared and per_process > 1 else "")
-        + (f" rt{rt_priority}" if rt_priority else ""),
+        + (f" rt{rt_priority}" if rt_priority else "")
+        + ("" if gc_freeze else " nofreeze"),
         "agents_per_process": per_process,
+        "gc_freeze": gc_freeze,
         "shared_session": shared and per_process > 1,
         "multi_options": list(multi_extra) if per_process > 1 else [],
         "rt_priority": rt_priority,
@@ -338,6 +344,11 @@ def render(rows: list[dict[str, Any]]) -> bool:
                               if not p["driving"]})
             note = (f"  ({r['driving_at_end']}/{r['robots']} driving at the end; "
                     f"holding: {', '.join(reasons)})")
+        gcs = [p["gc"] for p in r.get("per_process", []) if p.get("gc")]
+        if gcs:
+            worst = max(gcs, key=lambda g: max(g["max_ms"]))
+            note += (f"  (gc: longest pause {max(worst['max_ms']):.2f} ms; full collections "
+                     f"{max(g['count'][2] for g in gcs)} in the worst process's window)")
         if r.get("exited_early"):
             note += f"  ({r['exited_early']} exited during the window)"
         if r.get("multi_options"):
@@ -397,6 +408,14 @@ def _groupings(text: str) -> list[tuple[int, bool]]:
     return out
 
 
+def _on_off(text: str) -> list[bool]:
+    words = {"on": True, "off": False}
+    try:
+        return [words[x.strip()] for x in text.split(",") if x.strip()]
+    except KeyError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give on, off or on,off") from None
+
+
 def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x.strip()]
 
@@ -448,6 +467,12 @@ def main(argv: list[str] | None = None) -> int:
         help="K > 1 rows: the agents take their neighbours' States from a ring at each "
         "tick (Agent(states_at_tick=True)) instead of on Zenoh's threads",
     )
+    p.add_argument(
+        "--gc-freeze", type=_on_off, default=[True], metavar="on,off",
+        help="whether the agents freeze the garbage collector's view of what they made "
+        "while starting (Agent(freeze_gc=...), on in fleet agent); comma list, each a row "
+        "of its own, side by side",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
     args = p.parse_args(argv)
@@ -467,16 +492,17 @@ def main(argv: list[str] | None = None) -> int:
                 }[args.baseline]
                 kinds = [BARE_KINDS[x] for x in subs] + (
                     [] if args.no_agents
-                    else [f"agents/{k}/{int(sh)}/{rt}"
-                          for k, sh in args.per_process for rt in args.rt_priority])
+                    else [f"agents/{k}/{int(sh)}/{rt}/{int(fz)}"
+                          for k, sh in args.per_process for rt in args.rt_priority
+                          for fz in args.gc_freeze])
                 by_kind = {v: k for k, v in BARE_KINDS.items()}
                 for kind in kinds:
                     c.log(f"{kind}, {n} at {rate:g} Hz")
                     try:
                         if kind.startswith("agents/"):
-                            k, sh, rt = (int(x) for x in kind.split("/")[1:])
+                            k, sh, rt, fz = (int(x) for x in kind.split("/")[1:])
                             rows.append(run_agents(n, rate, args.duration, args.settle, k, rt,
-                                                   bool(sh), _multi_options(args)))
+                                                   bool(sh), _multi_options(args), bool(fz)))
                         else:
                             rows.append(
                                 run_bare(n, rate, args.duration, args.settle, by_kind[kind])
