@@ -72,9 +72,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from firmware_iface.errors import DeviceError, FirmwareError
+from firmware_iface.errors import DeviceError, DeviceTimeoutError, FirmwareError
 from firmware_iface.motor import MotorBoard, Received
-from firmware_iface.motor_messages import EncoderReport
+from firmware_iface.motor_messages import EncoderReport, Info, Status
 from firmware_iface.uwb import Reading, UwbPoller, UwbTag
 from fleet import gc_pauses
 from fleet.agent_log import AgentLog, agent_metadata
@@ -98,6 +98,8 @@ __all__ = ["WATCHDOG_MS", "Agent", "AgentStats"]
 log = logging.getLogger(__name__)
 
 WATCHDOG_MS = 250
+# how long the agent waits at its start for a board that does not answer yet
+BOARD_WAIT_S = 5.0
 UWB_RATE_MAX_HZ = 10.0
 DIAG_PERIOD_S = 1.0
 GUARD_LOG_S = 5.0
@@ -427,8 +429,7 @@ class Agent:
         self.scheduling = thread_policy()
         try:
             motor = MotorBoard(self.motor_url)
-            motor.configure(WATCHDOG_MS, max(1, min(1000, round(self.cfg.fleet.rate_hz))))
-            info = motor.info()
+            info, status = self._first_contact(motor, stop)
             if self.log_path is not None:
                 self.log = AgentLog(
                     self.log_path,
@@ -436,7 +437,7 @@ class Agent:
                         self.cfg, self.robot_id, info.wheel_radius_m, info.base_radius_m
                     ),
                 )
-            self._check_estop(motor)
+            self._check_estop(motor, status)
             tag = UwbTag(self.uwb_url)
             poller = UwbPoller(tag, min(UWB_RATE_MAX_HZ, self.cfg.fleet.rate_hz)).start()
             bus = Bus(
@@ -518,8 +519,30 @@ class Agent:
             slowest = ", ".join(f"{n} {t:.1f} s" for t, n in sorted(took, reverse=True)[:3])
             log.warning("%s: closing took %.1f s (%s)", self.robot_id, total, slowest)
 
-    def _check_estop(self, motor: MotorBoard) -> None:
-        status = motor.heartbeat()
+    def _first_contact(self, motor: MotorBoard, stop: threading.Event) -> tuple[Info, Status]:
+        """Configure the board, read its geometry (INFO) and status, waiting up to
+        ``BOARD_WAIT_S`` for it to answer: a board still booting, or an emulator busy
+        starting many robots, misses the first requests' 50 ms."""
+        deadline = time.monotonic() + BOARD_WAIT_S
+        waiting = False
+        while True:
+            try:
+                motor.configure(WATCHDOG_MS, max(1, min(1000, round(self.cfg.fleet.rate_hz))))
+                info = motor.info()
+                status = motor.heartbeat()
+            except DeviceTimeoutError as exc:
+                if stop.is_set() or time.monotonic() >= deadline:
+                    raise
+                if not waiting:
+                    log.warning("%s: %s; waiting up to %.0f s for it", self.robot_id, exc,
+                                BOARD_WAIT_S)
+                    waiting = True
+                continue
+            if waiting:
+                log.info("%s: the motor board answered", self.robot_id)
+            return info, status
+
+    def _check_estop(self, motor: MotorBoard, status: Status) -> None:
         if status.estopped:
             if self.release_estop:
                 log.warning("%s: releasing the board's e-stop (--release-estop)", self.robot_id)

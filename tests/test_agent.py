@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -110,6 +110,7 @@ def _fleet(
     robots: dict[str, tuple[tuple[float, float], tuple[float, float]]],
     shared: bool = False,
     at_tick: bool = False,
+    before_start: Callable[[FleetEmulator], None] | None = None,
 ) -> Iterator[_Fleet]:
     threads_before = set(threading.enumerate())
     cfg = _config(robots)
@@ -124,6 +125,8 @@ def _fleet(
     fleet: _Fleet | None = None
     try:
         fleet = _Fleet(cfg, emu, shared, at_tick)
+        if before_start is not None:
+            before_start(emu)
         fleet.start()
         yield fleet
     finally:
@@ -482,3 +485,22 @@ def test_closing_goes_on_through_an_error_and_names_a_slow_step(
     assert any("closing the log failed" in r.getMessage() for r in caplog.records)
     slow_line = [r.getMessage() for r in caplog.records if "closing took" in r.getMessage()]
     assert len(slow_line) == 1 and "(bus 0.1 s" in slow_line[0], slow_line
+
+
+@pytest.mark.timeout(60)
+def test_a_board_that_answers_late_is_waited_for(caplog: pytest.LogCaptureFixture) -> None:
+    """A motor board silent for the first second and a half of its agent's start (a
+    board still booting; an emulator busy starting 32 robots) is waited for, with one
+    warning, and the robot then drives."""
+    robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (1.5, 1.5))}
+    with caplog.at_level("INFO", logger="fleet.agent"), _fleet(
+        robots, before_start=lambda emu: emu.boards["r1"].freeze()
+    ) as fleet:
+        time.sleep(1.5)
+        assert fleet.agents["r1"].stats.loops == 0 and fleet.errors == {}
+        fleet.emu.boards["r1"].thaw()
+        assert _wait(lambda: fleet.agents["r1"].stats.loops > 50, 15.0)
+    messages = [r.getMessage() for r in caplog.records if r.getMessage().startswith("r1:")]
+    waiting = [m for m in messages if "waiting up to 5 s" in m]
+    assert len(waiting) == 1 and "no reply to CONFIGURE" in waiting[0], messages
+    assert "r1: the motor board answered" in messages
