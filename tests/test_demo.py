@@ -139,19 +139,12 @@ def _quiet() -> Console:
 
 
 @pytest.mark.timeout(150)
-def test_fleet_demo_default_converges_and_measures_its_links(tmp_path: Path) -> None:
-    """The main job as a user runs it: `fleet demo` on the embedded physical experiment."""
-    run_dir = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, "-m", "fleet.cli", "demo", "--out", str(run_dir), "--duration", "15",
-         "--json"],
-        capture_output=True,
-        text=True,
-        timeout=140,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads(proc.stdout)  # stdout is the JSON object and nothing else
+def test_fleet_demo_default_converges_and_measures_its_links(
+    physical_demo: tuple[Path, dict[str, Any]],
+) -> None:
+    """The main job as a user runs it: `fleet demo` on the embedded physical experiment
+    (the run is tests/conftest.py's, shared with tests/test_recording_e2e.py)."""
+    run_dir, summary = physical_demo
     assert summary == json.loads((run_dir / "summary.json").read_text())
     for key in ("robots", "converged", "formation_error_m", "velocity_spread_mps",
                 "time_to_converge_s", "mcap", "plot"):

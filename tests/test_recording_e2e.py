@@ -15,7 +15,6 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -29,19 +28,13 @@ from fleet.mcap_layout import SCHEMAS
 from fleet.replay_check import check_log
 
 ROOT = Path(__file__).resolve().parent.parent
-DEMO_S = 12.0
+DEMO_S = 15.0  # tests/conftest.py's PHYSICAL_DEMO_S: the fixture checks they agree
 
 
 @pytest.fixture(scope="module")
-def demo_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, dict[str, Any]]]:
-    run_dir = tmp_path_factory.mktemp("rec") / "run"
-    proc = subprocess.run(
-        [sys.executable, "-m", "fleet.cli", "demo", "--out", str(run_dir), "--duration",
-         str(DEMO_S), "--json"],
-        capture_output=True, text=True, timeout=150,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    summary = json.loads(proc.stdout)
+def demo_run(physical_demo: tuple[Path, dict[str, Any]]) -> tuple[Path, dict[str, Any]]:
+    run_dir, summary = physical_demo  # tests/conftest.py: shared with tests/test_demo.py
+    assert abs(summary["duration_s"] - DEMO_S) < 1.0, summary["duration_s"]
     # every test here reads the agents' logs: an agent that did not finish its own is
     # this fixture's failure, with its exit code and the end of its log
     for rid, robot in summary["per_robot"].items():
@@ -49,7 +42,7 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, d
         tail = agent_log.read_text(errors="replace")[-1500:] if agent_log.exists() else ""
         assert robot["exit_code"] == 0, (rid, robot["exit_code"], tail)
         assert summary["recording"]["agent_logs"][rid] is not None, (rid, tail)
-    yield run_dir, summary
+    return run_dir, summary
 
 
 def _read(path: Path) -> tuple[Any, list[tuple[Any, Any, Any]]]:
