@@ -8,7 +8,8 @@ recording.
 2. 20 % loss (a lost chunk stalls 200 ms, as a TCP retransmission) and +-50 ms jitter on
    the r3-r4 link, with `fleet monitor`'s verdict watched;
 3. r4's agent killed with SIGKILL and started again as a supervisor would;
-4. the recorder killed with SIGKILL and started again (it goes on in ``run_1.mcap``).
+4. the recorder killed with SIGKILL and started again (it goes on in ``run_1.mcap``);
+5. the r1-r2 link cut for 12 s, past Zenoh's 10 s session lease.
 
 Netem sits between agents only: the recorder hears each agent directly, so no link
 fault may lose a State from the record.
@@ -46,6 +47,8 @@ CUT_LINK = "r1-r2"  # r1 uses r2's States and r2 uses r1's: both lose a neighbou
 LOSSY_LINK = "r3-r4"  # r4 uses r3's States
 LOSSY_DELAY_MS = 68.0  # its configured delay
 KILLED = "r4"  # r1 and r2 use its States
+LEASE_S = 10.0  # Zenoh's session lease (its default; the fleet does not set it)
+LEASE_CUT_S = 12.0  # past it: the sessions close and must come back by themselves
 TIMEOUT_S = 420  # the whole run is in the first test's setup (about 40 s measured)
 
 
@@ -181,6 +184,7 @@ def links_run(module_dir: Path) -> dict[str, Any]:
             steps["loss_jitter"] = _loss_and_jitter(run)
             steps["kill_agent"] = _kill_agent(run)
             steps["kill_recorder"] = _kill_recorder(run)
+            steps["cut_past_lease"] = _cut(run, LEASE_CUT_S)
     analysis = _analyse(run)
     analysis["leftovers"] = leftovers(run)
     report(run, "links and processes", {
@@ -248,6 +252,38 @@ def test_a_five_second_cut_holds_still_and_the_fleet_reconverges(
         n0 = before[-1]["safety"]["reasons"].get("neighbour_stale", 0)
         n1 = after[0]["safety"]["reasons"].get("neighbour_stale", 0)
         assert n1 >= n0 + 1, (robot, n0, n1)  # counted in the diag
+
+
+@pytest.mark.timeout(TIMEOUT_S)
+def test_a_cut_past_the_session_lease_reconnects_and_drives_again(
+    links_run: dict[str, Any],
+) -> None:
+    """12 s without a byte through the r1-r2 proxy: each end first holds on the stale
+    States, then sees the other's token go when the session's lease runs out
+    (``neighbour_gone``); once the proxy forwards again the sessions reconnect by
+    themselves, the token comes back, and both drive again within 3 s."""
+    step = _step(links_run, "cut_past_lease")
+    ticks: dict[str, Ticks] = links_run["ticks"]
+    assert step.cleared is not None
+    for robot, other in (("r1", "r2"), ("r2", "r1")):
+        logs = links_run["logs"][robot]
+        gone = first_line(logs, f"{other}'s liveliness token is gone", step.injected)
+        assert gone is not None, robot
+        assert LEASE_S - 1.0 < gone[0] - step.injected < step.cleared - step.injected, gone
+        back = first_line(logs, f"{other} is back (liveliness)", step.cleared)
+        assert back is not None and back[0] - step.cleared < 3.0, (robot, back)
+        holds = ticks[robot].holds(step.injected, step.cleared + 5.0)
+        reasons = [x for h in holds for x in h.reasons]
+        assert f"neighbour_stale:{other}" in reasons and f"neighbour_gone:{other}" in reasons
+        assert holds[-1].resumed is not None, (robot, holds[-1])
+        assert holds[-1].resumed - step.cleared < 3.0, (robot, holds[-1])
+        print(f"cut past the lease: {robot} saw {other} gone {gone[0] - step.injected:.1f} s "
+              f"in, back {back[0] - step.cleared:.2f} s and driving "
+              f"{holds[-1].resumed - step.cleared:.2f} s after the restore")
+    for robot, windows in step.data["still_while_held"].items():
+        for w in windows:
+            assert w["max_speed_mps"] < 0.01 and w["moved_m"] < 0.01, (robot, w)
+    assert step.data["reconverge_s"] is not None, "the fleet did not re-converge"
 
 
 @pytest.mark.timeout(TIMEOUT_S)
