@@ -21,7 +21,7 @@ from collections import deque
 from typing import Any
 
 GENERATIONS = 3
-_RECENT = 4096  # pauses kept: a minute of young collections at a few per tick
+_RECENT = 4096  # pauses kept: an agent process makes 10-20 a minute (docs/scaling.md)
 
 _lock = threading.Lock()
 _pauses: deque[tuple[int, int, int]] = deque(maxlen=_RECENT)  # (end ns, generation, ns)
