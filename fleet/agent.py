@@ -196,7 +196,9 @@ class Agent:
     tick, a Zenoh thread no longer takes the GIL for each, and the diag's
     ``latency_ms`` becomes the age at the tick (for a computer emulating many robots,
     docs/scaling.md). ``freeze_gc``: before the loop starts, put everything alive into
-    the garbage collector's permanent generation (:mod:`fleet.gc_pauses`).
+    the garbage collector's permanent generation (:mod:`fleet.gc_pauses`; off: with
+    it, 32 agents in 4-agent processes ran worse, for a reason not found,
+    docs/scaling.md).
     """
 
     def __init__(
@@ -213,7 +215,7 @@ class Agent:
         log_path: str | Path | None = None,
         rt_priority: int = 0,
         states_at_tick: bool = False,
-        freeze_gc: bool = True,
+        freeze_gc: bool = False,
     ) -> None:
         robots = {r.id: r for r in cfg.robots}
         if robot_id not in robots:

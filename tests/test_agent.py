@@ -9,6 +9,7 @@ time, so a faster world would make the encoder velocities wrong.
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -50,7 +51,8 @@ def _config(robots: dict[str, tuple[tuple[float, float], tuple[float, float]]]) 
 
 class _Fleet:
     def __init__(
-        self, cfg: FleetConfig, emu: FleetEmulator, shared: bool = False, at_tick: bool = False
+        self, cfg: FleetConfig, emu: FleetEmulator, shared: bool = False, at_tick: bool = False,
+        freeze_gc: bool = False,
     ) -> None:
         self.cfg = cfg
         self.emu = emu
@@ -72,6 +74,7 @@ class _Fleet:
                 zenoh=None if self.session else _zconf(ports[i], ports[:i]),
                 session=self.session,
                 states_at_tick=at_tick,
+                freeze_gc=freeze_gc,
             )
             self.stops[r.id] = threading.Event()
 
@@ -111,6 +114,7 @@ def _fleet(
     shared: bool = False,
     at_tick: bool = False,
     before_start: Callable[[FleetEmulator], None] | None = None,
+    freeze_gc: bool = False,
 ) -> Iterator[_Fleet]:
     threads_before = set(threading.enumerate())
     cfg = _config(robots)
@@ -124,7 +128,7 @@ def _fleet(
     assert device_dir is not None
     fleet: _Fleet | None = None
     try:
-        fleet = _Fleet(cfg, emu, shared, at_tick)
+        fleet = _Fleet(cfg, emu, shared, at_tick, freeze_gc)
         if before_start is not None:
             before_start(emu)
         fleet.start()
@@ -166,7 +170,14 @@ TRIANGLE = {
 
 @pytest.mark.timeout(60)
 def test_three_agents_converge_to_formation() -> None:
-    with _fleet(TRIANGLE) as fleet:
+    try:
+        _three_agents_converge()
+    finally:
+        gc.unfreeze()  # Agent(freeze_gc=True) froze this test process's objects too
+
+
+def _three_agents_converge() -> None:
+    with _fleet(TRIANGLE, freeze_gc=True) as fleet:
         before = fleet.formation_error()
         assert _wait(lambda: all(not a.stats.stopped for a in fleet.agents.values()), 10.0)
         t0 = time.monotonic()
@@ -187,7 +198,8 @@ def test_three_agents_converge_to_formation() -> None:
             assert a.stats.uwb_fixes > 10
             assert a.stats.encoder_reports > 100
             assert a.stats.overruns < a.stats.loops * 0.05
-        # what the process made while starting is frozen, and the diag shows the pauses
+        # freeze_gc: what the process made while starting is frozen; the diag shows the
+        # collector's pauses
         gc_diag = fleet.agents["r1"].diag(time.monotonic(), 0, {})["loop"]["gc"]
         assert gc_diag["frozen"] > 10_000, gc_diag
         assert len(gc_diag["count"]) == len(gc_diag["max_ms"]) == 3

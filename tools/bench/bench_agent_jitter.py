@@ -179,7 +179,7 @@ def _spawn_groups(
 def run_agents(
     n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1,
     rt_priority: int = 0, shared: bool = False, multi_extra: tuple[str, ...] = (),
-    gc_freeze: bool = True,
+    gc_freeze: bool = False,
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
@@ -189,7 +189,7 @@ def run_agents(
     observer: c.DiagObserver | None = None
     ids = [f"r{i + 1}" for i in range(n)]
     lifetime = 2 * START_BUDGET_S + settle_s + duration_s + 60.0  # the safety net
-    no_freeze = () if gc_freeze else ("--no-gc-freeze",)
+    freeze = ("--gc-freeze",) if gc_freeze else ()
     try:
         devices = c.start_emulator(group, cfg_path, lifetime + 60.0)
 
@@ -204,7 +204,7 @@ def run_agents(
             restarts = 0
             procs, ports = _spawn_groups(group, cfg_path, ids, devices, per_process,
                                          lifetime, 60.0 + 10.0 * per_process, rt_priority,
-                                         shared, (*multi_extra, *no_freeze))
+                                         shared, (*multi_extra, *freeze))
         c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
@@ -242,7 +242,7 @@ def run_agents(
         "kind": ("agents" if per_process == 1 else f"agents/{per_process}")
         + ("s" if shared and per_process > 1 else "")
         + (f" rt{rt_priority}" if rt_priority else "")
-        + ("" if gc_freeze else " nofreeze"),
+        + (" gc-freeze" if gc_freeze else ""),
         "agents_per_process": per_process,
         "gc_freeze": gc_freeze,
         "shared_session": shared and per_process > 1,
@@ -468,9 +468,9 @@ def main(argv: list[str] | None = None) -> int:
         "tick (Agent(states_at_tick=True)) instead of on Zenoh's threads",
     )
     p.add_argument(
-        "--gc-freeze", type=_on_off, default=[True], metavar="on,off",
+        "--gc-freeze", type=_on_off, default=[False], metavar="on,off",
         help="whether the agents freeze the garbage collector's view of what they made "
-        "while starting (Agent(freeze_gc=...), on in fleet agent); comma list, each a row "
+        "while starting (Agent(freeze_gc=...), off in fleet agent); comma list, each a row "
         "of its own, side by side",
     )
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
