@@ -47,9 +47,11 @@ Targets: agents, 16 at 100 Hz: p99 (max over agents) < 1 ms. Bare zenoh, 32 at
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
+import re
 import signal
 import statistics
 import sys
@@ -179,7 +181,7 @@ def _spawn_groups(
 def run_agents(
     n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1,
     rt_priority: int = 0, shared: bool = False, multi_extra: tuple[str, ...] = (),
-    gc_freeze: bool = False,
+    gc_freeze: bool = False, emulator_rt: int = 0,
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
@@ -192,6 +194,9 @@ def run_agents(
     freeze = ("--gc-freeze",) if gc_freeze else ()
     try:
         devices = c.start_emulator(group, cfg_path, lifetime + 60.0)
+        if emulator_rt:
+            emulator = next(p for p in group.procs if p.name == "emulator")
+            _threads_fifo(emulator.popen.pid, emulator_rt)
 
         def argv_for(i: int, port: int) -> list[str]:
             return c.agent_argv(cfg_path, ids[i], devices, port, lifetime, rt_priority,
@@ -221,6 +226,7 @@ def run_agents(
         if observer is not None:
             observer.close()
         group.stop_all()
+    behind = _world_behind(workdir / "emulator.log")
     group.remove_workdir()
     fresh = [r for r in ids if final[r]["t_ns"] >= max(reset_ns, end_ns - FRESH_S * 1e9)]
     per = [
@@ -242,8 +248,10 @@ def run_agents(
         "kind": ("agents" if per_process == 1 else f"agents/{per_process}")
         + ("s" if shared and per_process > 1 else "")
         + (f" rt{rt_priority}" if rt_priority else "")
-        + (" gc-freeze" if gc_freeze else ""),
+        + (" gc-freeze" if gc_freeze else "")
+        + (f" emu-rt{emulator_rt}" if emulator_rt else ""),
         "agents_per_process": per_process,
+        "emulator_rt": emulator_rt,
         "gc_freeze": gc_freeze,
         "shared_session": shared and per_process > 1,
         "multi_options": list(multi_extra) if per_process > 1 else [],
@@ -257,6 +265,7 @@ def run_agents(
         "exited_early": exited,
         "driving_at_start": driving0,
         "driving_at_end": sum(1 for x in per if x["driving"]),
+        "emulator_behind": behind,
         "cpu": cpu,
         "per_process": per,
     }
@@ -349,6 +358,10 @@ def render(rows: list[dict[str, Any]]) -> bool:
             worst = max(gcs, key=lambda g: max(g["max_ms"]))
             note += (f"  (gc: longest pause {max(worst['max_ms']):.2f} ms; full collections "
                      f"{max(g['count'][2] for g in gcs)} in the worst process's window)")
+        if r.get("emulator_behind", {}).get("times"):
+            eb = r["emulator_behind"]
+            note += (f"  (emulator's world fell behind {eb['times']} times, "
+                     f"{eb['dropped_s']:.2f} s dropped)")
         if r.get("exited_early"):
             note += f"  ({r['exited_early']} exited during the window)"
         if r.get("multi_options"):
@@ -385,6 +398,27 @@ def render(rows: list[dict[str, Any]]) -> bool:
     if not verdicts:
         print("(no target configuration in this run: 16 agents / 32 bare at 100 Hz)")
     return ok
+
+
+def _world_behind(log_path: Path) -> dict[str, float]:
+    """How often the emulator's world clock fell more than 0.25 s behind the wall clock
+    and dropped its backlog (sim_hw.world.run_realtime logs each), over the whole run,
+    and the seconds dropped: where it did, the emulated robots were not real-time."""
+    times = 0
+    dropped = 0.0
+    with contextlib.suppress(OSError):
+        for line in log_path.read_text(errors="replace").splitlines():
+            m = re.search(r"world clock ([0-9.]+) s behind", line)
+            if m:
+                times += 1
+                dropped += float(m.group(1))
+    return {"times": times, "dropped_s": round(dropped, 3)}
+
+
+def _threads_fifo(pid: int, priority: int) -> None:
+    """Every thread process ``pid`` has now, ``SCHED_FIFO`` at ``priority``."""
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        os.sched_setscheduler(int(task.name), os.SCHED_FIFO, os.sched_param(priority))
 
 
 def _multi_options(args: argparse.Namespace) -> tuple[str, ...]:
@@ -473,6 +507,11 @@ def main(argv: list[str] | None = None) -> int:
         "while starting (Agent(freeze_gc=...), off in fleet agent); comma list, each a row "
         "of its own, side by side",
     )
+    p.add_argument(
+        "--emulator-rt", type=_ints, default=[0], metavar="P,...",
+        help="every thread of the emulator SCHED_FIFO at P once it is up (0: normal), as "
+        "hardware is never late for the agents; comma list, each a row of its own",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
     args = p.parse_args(argv)
@@ -492,17 +531,18 @@ def main(argv: list[str] | None = None) -> int:
                 }[args.baseline]
                 kinds = [BARE_KINDS[x] for x in subs] + (
                     [] if args.no_agents
-                    else [f"agents/{k}/{int(sh)}/{rt}/{int(fz)}"
+                    else [f"agents/{k}/{int(sh)}/{rt}/{int(fz)}/{erp}"
                           for k, sh in args.per_process for rt in args.rt_priority
-                          for fz in args.gc_freeze])
+                          for fz in args.gc_freeze for erp in args.emulator_rt])
                 by_kind = {v: k for k, v in BARE_KINDS.items()}
                 for kind in kinds:
                     c.log(f"{kind}, {n} at {rate:g} Hz")
                     try:
                         if kind.startswith("agents/"):
-                            k, sh, rt, fz = (int(x) for x in kind.split("/")[1:])
+                            k, sh, rt, fz, erp = (int(x) for x in kind.split("/")[1:])
                             rows.append(run_agents(n, rate, args.duration, args.settle, k, rt,
-                                                   bool(sh), _multi_options(args), bool(fz)))
+                                                   bool(sh), _multi_options(args), bool(fz),
+                                                   erp))
                         else:
                             rows.append(
                                 run_bare(n, rate, args.duration, args.settle, by_kind[kind])
