@@ -38,7 +38,11 @@ machine as a whole (/proc/stat: includes other users' work, but it is sampled at
 scheduler tick and under-counts light periodic loads like these; trust it when it reads
 near the core count) and our processes, exactly (/proc/<pid>/task/*/schedstat: the
 emulator, the N workers); the 1-minute load average at the start (it lags: it still
-shows a previous heavy row for a minute or two).
+shows a previous heavy row for a minute or two). Notes after a row: the robots not
+driving at the end and why; the longest garbage-collector pause an agent reported
+(``loop.gc``); and how often the emulator's world clock fell more than 0.25 s behind
+and dropped its backlog (then the emulated robots were not real-time, and the row says
+nothing about a real fleet of that size).
 
 Targets: agents, 16 at 100 Hz: p99 (max over agents) < 1 ms. Bare zenoh, 32 at
 100 Hz: p99 < 0.1 ms, using about one core.
