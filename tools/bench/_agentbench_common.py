@@ -147,15 +147,18 @@ def circle_layout(n: int) -> list[tuple[float, float]]:
     return pts
 
 
-def fleet_toml(name: str, n: int, rate_hz: float) -> str:
+def fleet_toml(name: str, n: int, rate_hz: float, emulated: range | None = None) -> str:
     """``n`` robots ``r1``..``rn`` already in formation (offset = start - centre), all on
-    ``"sim"`` devices, linked in a ring ``r_i <-> r_{i+1}`` (both ways)."""
+    ``"sim"`` devices (``emulated``: only the robots of these indices, the others on
+    ``/dev/null``, so that ``fleet emulate`` serves only those), linked in a ring
+    ``r_i <-> r_{i+1}`` (both ways)."""
     cx, cy = ROOM_W / 2.0, ROOM_L / 2.0
     lines = [f'[fleet]\nname = "{name}"\nrate_hz = {rate_hz:g}\n', "[gains]\nk1 = 1.0\nk2 = 1.4\n"]
     for i, (x, y) in enumerate(circle_layout(n)):
+        dev = "sim" if emulated is None or i in emulated else "/dev/null"
         lines.append(
             f'[[robots]]\nid = "r{i + 1}"\noffset = [{x - cx:.4f}, {y - cy:.4f}]\n'
-            f'start = [{x:.4f}, {y:.4f}]\nmotor = "sim"\nuwb = "sim"\n'
+            f'start = [{x:.4f}, {y:.4f}]\nmotor = "{dev}"\nuwb = "{dev}"\n'
         )
     pairs = [(i, i + 1) for i in range(n - 1)] + ([(n - 1, 0)] if n > 2 else [])
     for a, b in pairs:
@@ -224,8 +227,8 @@ class ProcGroup:
 
     def stop_all(self, timeout_s: float = 10.0) -> None:
         """Stop everything, the emulator last (so no agent sees its devices vanish)."""
-        self.stop([p for p in self.procs if p.name != "emulator"], timeout_s)
-        self.stop([p for p in self.procs if p.name == "emulator"], timeout_s)
+        self.stop([p for p in self.procs if not p.name.startswith("emulator")], timeout_s)
+        self.stop([p for p in self.procs if p.name.startswith("emulator")], timeout_s)
         for p in self.procs:
             with contextlib.suppress(OSError):
                 p.log_fh.close()
@@ -254,13 +257,15 @@ def read_json_stdout(proc: Proc, timeout_s: float) -> dict[str, Any] | None:
 
 
 def start_emulator(
-    group: ProcGroup, config: Path, lifetime_s: float, timeout_s: float = 30.0
+    group: ProcGroup, config: Path, lifetime_s: float, timeout_s: float = 30.0,
+    name: str = "emulator",
 ) -> dict[str, Any]:
     """``fleet emulate --devices-json`` in its own process; the devices map once ready.
-    ``lifetime_s`` is its ``--duration``: a safety net should we be killed by SIGKILL."""
-    devices = group.workdir / "devices.json"
+    ``lifetime_s`` is its ``--duration``: a safety net should we be killed by SIGKILL.
+    ``name`` (starting with "emulator") names its log and its row in the CPU counts."""
+    devices = group.workdir / f"{name}-devices.json"
     proc = group.spawn(
-        "emulator",
+        name,
         [
             sys.executable,
             "-m",

@@ -143,8 +143,8 @@ def _measure(
     mark1 = c.cpu_mark(group.procs)
     cpu = c.cpu_between(mark0, mark1)
     per = cpu["per_proc_cores"]
-    cpu["emulator_cores"] = per.get("emulator", 0.0)
-    cpu["workers_cores"] = sum(v for k, v in per.items() if k != "emulator")
+    cpu["emulator_cores"] = sum(v for k, v in per.items() if k.startswith("emulator"))
+    cpu["workers_cores"] = sum(v for k, v in per.items() if not k.startswith("emulator"))
     cpu["load_average_start"] = load
     cpu["load_average_end"] = c.load_average()
     return cpu, reset_ns, time.time_ns()
@@ -185,7 +185,7 @@ def _spawn_groups(
 def run_agents(
     n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1,
     rt_priority: int = 0, shared: bool = False, multi_extra: tuple[str, ...] = (),
-    gc_freeze: bool = False, emulator_rt: int = 0,
+    gc_freeze: bool = False, emulator_rt: int = 0, emulator_shards: int = 1,
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
@@ -197,10 +197,11 @@ def run_agents(
     lifetime = 2 * START_BUDGET_S + settle_s + duration_s + 60.0  # the safety net
     freeze = ("--gc-freeze",) if gc_freeze else ()
     try:
-        devices = c.start_emulator(group, cfg_path, lifetime + 60.0)
+        devices = _start_emulators(group, workdir, name, n, rate, lifetime + 60.0,
+                                   emulator_shards)
         if emulator_rt:
-            emulator = next(p for p in group.procs if p.name == "emulator")
-            _threads_fifo(emulator.popen.pid, emulator_rt)
+            for emulator in (p for p in group.procs if p.name.startswith("emulator")):
+                _threads_fifo(emulator.popen.pid, emulator_rt)
 
         def argv_for(i: int, port: int) -> list[str]:
             return c.agent_argv(cfg_path, ids[i], devices, port, lifetime, rt_priority,
@@ -230,7 +231,7 @@ def run_agents(
         if observer is not None:
             observer.close()
         group.stop_all()
-    behind = _world_behind(workdir / "emulator.log")
+    behind = _world_behind(sorted(workdir.glob("emulator*.log")))
     group.remove_workdir()
     fresh = [r for r in ids if final[r]["t_ns"] >= max(reset_ns, end_ns - FRESH_S * 1e9)]
     per = [
@@ -253,9 +254,11 @@ def run_agents(
         + ("s" if shared and per_process > 1 else "")
         + (f" rt{rt_priority}" if rt_priority else "")
         + (" gc-freeze" if gc_freeze else "")
-        + (f" emu-rt{emulator_rt}" if emulator_rt else ""),
+        + (f" emu-rt{emulator_rt}" if emulator_rt else "")
+        + (f" emu/{emulator_shards}" if emulator_shards > 1 else ""),
         "agents_per_process": per_process,
         "emulator_rt": emulator_rt,
+        "emulator_shards": emulator_shards,
         "gc_freeze": gc_freeze,
         "shared_session": shared and per_process > 1,
         "multi_options": list(multi_extra) if per_process > 1 else [],
@@ -404,14 +407,37 @@ def render(rows: list[dict[str, Any]]) -> bool:
     return ok
 
 
-def _world_behind(log_path: Path) -> dict[str, float]:
+def _start_emulators(
+    group: c.ProcGroup, workdir: Path, name: str, n: int, rate: float, lifetime_s: float,
+    shards: int,
+) -> dict[str, Any]:
+    """One ``fleet emulate`` for the N robots, or ``shards`` of them, each serving a
+    contiguous block of robots (its own fleet.toml, the others' devices on /dev/null): one
+    interpreter runs out at about 0.9 cores, 32 robots' worth (docs/scaling.md). The
+    robots do not touch in the world, so the blocks are independent. The merged devices."""
+    if shards <= 1:
+        return c.start_emulator(group, workdir / "fleet.toml", lifetime_s)
+    devices: dict[str, Any] = {}
+    size = -(-n // shards)
+    for k in range(shards):
+        block = range(k * size, min(n, (k + 1) * size))
+        path = workdir / f"fleet-emulator-{k + 1}.toml"
+        path.write_text(c.fleet_toml(name, n, rate, emulated=block))
+        devices.update(c.start_emulator(group, path, lifetime_s, name=f"emulator-{k + 1}"))
+    return devices
+
+
+def _world_behind(log_paths: list[Path]) -> dict[str, float]:
     """How often the emulator's world clock fell more than 0.25 s behind the wall clock
     and dropped its backlog (sim_hw.world.run_realtime logs each), over the whole run,
     and the seconds dropped: where it did, the emulated robots were not real-time."""
     times = 0
     dropped = 0.0
-    with contextlib.suppress(OSError):
-        for line in log_path.read_text(errors="replace").splitlines():
+    for log_path in log_paths:
+        text = ""
+        with contextlib.suppress(OSError):
+            text = log_path.read_text(errors="replace")
+        for line in text.splitlines():
             m = re.search(r"world clock ([0-9.]+) s behind", line)
             if m:
                 times += 1
@@ -516,6 +542,11 @@ def main(argv: list[str] | None = None) -> int:
         help="every thread of the emulator SCHED_FIFO at P once it is up (0: normal), as "
         "hardware is never late for the agents; comma list, each a row of its own",
     )
+    p.add_argument(
+        "--emulator-shards", type=_ints, default=[1], metavar="K,...",
+        help="the robots' boards and tags served by K fleet emulate processes, a block "
+        "each (one interpreter runs out at about 32 robots); comma list, rows side by side",
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
     args = p.parse_args(argv)
@@ -535,18 +566,19 @@ def main(argv: list[str] | None = None) -> int:
                 }[args.baseline]
                 kinds = [BARE_KINDS[x] for x in subs] + (
                     [] if args.no_agents
-                    else [f"agents/{k}/{int(sh)}/{rt}/{int(fz)}/{erp}"
+                    else [f"agents/{k}/{int(sh)}/{rt}/{int(fz)}/{erp}/{es}"
                           for k, sh in args.per_process for rt in args.rt_priority
-                          for fz in args.gc_freeze for erp in args.emulator_rt])
+                          for fz in args.gc_freeze for erp in args.emulator_rt
+                          for es in args.emulator_shards])
                 by_kind = {v: k for k, v in BARE_KINDS.items()}
                 for kind in kinds:
                     c.log(f"{kind}, {n} at {rate:g} Hz")
                     try:
                         if kind.startswith("agents/"):
-                            k, sh, rt, fz, erp = (int(x) for x in kind.split("/")[1:])
+                            k, sh, rt, fz, erp, es = (int(x) for x in kind.split("/")[1:])
                             rows.append(run_agents(n, rate, args.duration, args.settle, k, rt,
                                                    bool(sh), _multi_options(args), bool(fz),
-                                                   erp))
+                                                   erp, es))
                         else:
                             rows.append(
                                 run_bare(n, rate, args.duration, args.settle, by_kind[kind])
