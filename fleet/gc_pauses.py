@@ -27,6 +27,7 @@ _lock = threading.Lock()
 _pauses: deque[tuple[int, int, int]] = deque(maxlen=_RECENT)  # (end ns, generation, ns)
 _started: dict[int, int] = {}  # thread id -> start ns of the collection it runs
 _installed = False
+_frozen = 0  # objects frozen by freeze(): counted there, once (the count walks them all)
 
 
 def _on_gc(phase: str, info: dict[str, Any]) -> None:
@@ -51,7 +52,18 @@ def watch() -> None:
 
 def freeze() -> None:
     """Move everything alive now out of the collector's reach (see the module's text)."""
+    global _frozen
     gc.freeze()
+    # gc.get_freeze_count() walks the whole permanent generation: 1.7 ms for 53,000
+    # objects, with the GIL held. Counted here, once, not in every diag.
+    _frozen = gc.get_freeze_count()
+
+
+def unfreeze() -> None:
+    """Give the frozen objects back to the collector (a test's clean-up)."""
+    global _frozen
+    gc.unfreeze()
+    _frozen = 0
 
 
 def summary(window_s: float, now_ns: int | None = None) -> dict[str, Any]:
@@ -72,5 +84,5 @@ def summary(window_s: float, now_ns: int | None = None) -> dict[str, Any]:
         "count": counts,
         "max_ms": [round(t / 1e6, 3) for t in longest],
         "total_ms": round(total / 1e6, 3),
-        "frozen": gc.get_freeze_count(),
+        "frozen": _frozen,
     }

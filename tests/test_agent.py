@@ -9,7 +9,6 @@ time, so a faster world would make the encoder velocities wrong.
 
 from __future__ import annotations
 
-import gc
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -21,6 +20,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from fleet import gc_pauses
 from fleet.agent import Agent, pose_due
 from fleet.bus import isolated_config
 from fleet.config import FleetConfig, parse_config
@@ -173,7 +173,7 @@ def test_three_agents_converge_to_formation() -> None:
     try:
         _three_agents_converge()
     finally:
-        gc.unfreeze()  # Agent(freeze_gc=True) froze this test process's objects too
+        gc_pauses.unfreeze()  # Agent(freeze_gc=True) froze this test process's objects too
 
 
 def _three_agents_converge() -> None:

@@ -36,12 +36,23 @@ def test_a_full_collection_is_counted_with_its_length_and_leaves_the_window() ->
 
 
 @pytest.mark.timeout(20)
-def test_freeze_moves_the_live_objects_out_of_the_collected_generations() -> None:
+def test_freeze_moves_the_live_objects_out_of_the_collected_generations(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     kept = [[i] for i in range(10_000)]
     try:
         gc_pauses.freeze()
-        assert gc_pauses.summary(1.0)["frozen"] >= len(kept)
         assert gc.get_freeze_count() >= len(kept)
+        # the diag's summary must not count them again: gc.get_freeze_count() walks the
+        # whole permanent generation with the GIL held (1.7 ms for an agent's 53,000
+        # objects, once a second in every agent of a process)
+        monkeypatch.setattr(gc, "get_freeze_count", _walks)
+        assert gc_pauses.summary(1.0)["frozen"] >= len(kept)
     finally:
-        gc.unfreeze()  # the rest of the session collects as usual
-    assert gc.get_freeze_count() == 0
+        monkeypatch.undo()
+        gc_pauses.unfreeze()  # the rest of the session collects as usual
+    assert gc.get_freeze_count() == 0 and gc_pauses.summary(1.0)["frozen"] == 0
+
+
+def _walks() -> int:
+    raise AssertionError("summary() walked the permanent generation")
