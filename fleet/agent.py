@@ -196,9 +196,9 @@ class Agent:
     tick, a Zenoh thread no longer takes the GIL for each, and the diag's
     ``latency_ms`` becomes the age at the tick (for a computer emulating many robots,
     docs/scaling.md). ``freeze_gc``: before the loop starts, put everything alive into
-    the garbage collector's permanent generation (:mod:`fleet.gc_pauses`; off: with
-    it, 32 agents in 4-agent processes ran worse, for a reason not found,
-    docs/scaling.md).
+    the garbage collector's permanent generation (:mod:`fleet.gc_pauses`): a full
+    collection then walks only what the run made, not the 12-17 ms of an agent's
+    start-up (docs/scaling.md).
     """
 
     def __init__(
@@ -215,7 +215,7 @@ class Agent:
         log_path: str | Path | None = None,
         rt_priority: int = 0,
         states_at_tick: bool = False,
-        freeze_gc: bool = False,
+        freeze_gc: bool = True,
     ) -> None:
         robots = {r.id: r for r in cfg.robots}
         if robot_id not in robots:

@@ -1041,7 +1041,8 @@ def test_real_agents_drive_a_fleet_under_tls_and_the_acl(tmp_path: Path) -> None
             earlier = tuple(ends[r] for r in ("r1", "r2", "r3")[:i])
             agents[rid] = Agent(cfg, rid, motor_url=devices[rid]["motor"],
                                 uwb_url=devices[rid]["uwb"],
-                                zenoh=_zc(cfg, rid, listen=(ends[rid],), connect=earlier))
+                                zenoh=_zc(cfg, rid, listen=(ends[rid],), connect=earlier),
+                                freeze_gc=False)  # in the test's process: not frozen
 
         def run(rid: str) -> None:
             try:

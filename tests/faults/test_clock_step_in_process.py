@@ -88,7 +88,8 @@ def _agents(
             r.id: Agent(cfg, r.id, motor_url=devices[r.id]["motor"],
                         uwb_url=devices[r.id]["uwb"],
                         zenoh=isolated_config([ports[i]], ports[:i]),
-                        log_path=log_dir / f"{r.id}.mcap")
+                        log_path=log_dir / f"{r.id}.mcap",
+                        freeze_gc=False)  # in the test's process: not frozen
             for i, r in enumerate(cfg.robots)
         }
 

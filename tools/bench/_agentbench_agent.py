@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--raw-rate", type=float, default=50.0)
     p.add_argument("--duration", type=float, help="safety net: stop after this many s")
     p.add_argument("--rt-priority", type=int, default=0, help="as fleet agent's")
-    p.add_argument("--gc-freeze", action="store_true", help="Agent(freeze_gc=True)")
+    p.add_argument("--no-gc-freeze", action="store_true", help="Agent(freeze_gc=False)")
     args = p.parse_args(argv)
 
     cfg = load_config(args.config)
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         uwb_url=args.uwb,
         zenoh=_zconf(args.listen, args.connect),
         rt_priority=args.rt_priority,
-        freeze_gc=args.gc_freeze,
+        freeze_gc=not args.no_gc_freeze,
     )
     raw = (
         RawPair(args.robot, _zconf(args.raw_listen, args.raw_connect), args.raw_rate)

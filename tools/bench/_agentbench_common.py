@@ -55,7 +55,7 @@ def agent_argv(
     port: int,
     lifetime_s: float,
     rt_priority: int = 0,
-    gc_freeze: bool = False,
+    gc_freeze: bool = True,
 ) -> list[str]:
     """The command line of one agent worker listening on ``port``; ``lifetime_s`` is its
     ``--duration``, a safety net against orphans; ``rt_priority`` as ``fleet agent``'s;
@@ -77,7 +77,7 @@ def agent_argv(
         f"{lifetime_s:g}",
         "--rt-priority",
         str(rt_priority),
-        *(("--gc-freeze",) if gc_freeze else ()),
+        *(() if gc_freeze else ("--no-gc-freeze",)),
     ]
 
 

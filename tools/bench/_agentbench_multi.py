@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--switch-interval", type=float, default=0.0, help="sys.setswitchinterval")
     p.add_argument("--threads-rt", type=int, default=0, help="every thread SCHED_FIFO at P")
     p.add_argument("--states-at-tick", action="store_true", help="Agent(states_at_tick=True)")
-    p.add_argument("--gc-freeze", action="store_true", help="Agent(freeze_gc=True)")
+    p.add_argument("--no-gc-freeze", action="store_true", help="Agent(freeze_gc=False)")
     args = p.parse_args(argv)
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         Agent(cfg, s["robot"], motor_url=s["motor"], uwb_url=s["uwb"],
               zenoh=None if session else isolated_config([s["listen"]], s.get("connect", [])),
               session=session, rt_priority=args.rt_priority,
-              states_at_tick=args.states_at_tick, freeze_gc=args.gc_freeze)
+              states_at_tick=args.states_at_tick, freeze_gc=not args.no_gc_freeze)
         for s in specs
     ]
     errors: dict[str, str] = {}

@@ -185,7 +185,7 @@ def _spawn_groups(
 def run_agents(
     n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1,
     rt_priority: int = 0, shared: bool = False, multi_extra: tuple[str, ...] = (),
-    gc_freeze: bool = False, emulator_rt: int = 0, emulator_shards: int = 1,
+    gc_freeze: bool = True, emulator_rt: int = 0, emulator_shards: int = 1,
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
@@ -195,7 +195,7 @@ def run_agents(
     observer: c.DiagObserver | None = None
     ids = [f"r{i + 1}" for i in range(n)]
     lifetime = 2 * START_BUDGET_S + settle_s + duration_s + 60.0  # the safety net
-    freeze = ("--gc-freeze",) if gc_freeze else ()
+    freeze = () if gc_freeze else ("--no-gc-freeze",)
     try:
         devices = _start_emulators(group, workdir, name, n, rate, lifetime + 60.0,
                                    emulator_shards)
@@ -253,7 +253,7 @@ def run_agents(
         "kind": ("agents" if per_process == 1 else f"agents/{per_process}")
         + ("s" if shared and per_process > 1 else "")
         + (f" rt{rt_priority}" if rt_priority else "")
-        + (" gc-freeze" if gc_freeze else "")
+        + ("" if gc_freeze else " no-gc-freeze")
         + (f" emu-rt{emulator_rt}" if emulator_rt else "")
         + (f" emu/{emulator_shards}" if emulator_shards > 1 else ""),
         "agents_per_process": per_process,
@@ -532,9 +532,9 @@ def main(argv: list[str] | None = None) -> int:
         "tick (Agent(states_at_tick=True)) instead of on Zenoh's threads",
     )
     p.add_argument(
-        "--gc-freeze", type=_on_off, default=[False], metavar="on,off",
+        "--gc-freeze", type=_on_off, default=[True], metavar="on,off",
         help="whether the agents freeze the garbage collector's view of what they made "
-        "while starting (Agent(freeze_gc=...), off in fleet agent); comma list, each a row "
+        "while starting (Agent(freeze_gc=...), on in fleet agent); comma list, each a row "
         "of its own, side by side",
     )
     p.add_argument(
