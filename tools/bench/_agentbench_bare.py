@@ -20,13 +20,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import signal
 import struct
 import sys
-import threading
 import time
 
 import zenoh
+from _worker_signals import signal_events
 
 PAYLOAD_BYTES = 76
 
@@ -63,19 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
 
-    stop = threading.Event()
-    reset = threading.Event()
+    stop, reset = signal_events()
     received = [0]
-
-    def on_stop(signum: int, frame: object) -> None:
-        stop.set()
-
-    def on_usr1(signum: int, frame: object) -> None:
-        reset.set()
-
-    signal.signal(signal.SIGINT, on_stop)
-    signal.signal(signal.SIGTERM, on_stop)
-    signal.signal(signal.SIGUSR1, on_usr1)
 
     def on_sample(sample: zenoh.Sample) -> None:
         received[0] += 1

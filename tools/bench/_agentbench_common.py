@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -393,32 +393,6 @@ class DiagObserver:
 
     def close(self) -> None:
         self.bus.close()
-
-
-def worker_signals(on_reset: Callable[[], None]) -> threading.Event:
-    """An agent worker's stop event, set by SIGINT and SIGTERM; SIGUSR1 runs
-    ``on_reset`` (a fresh measurement window) on a helper thread, never inside the
-    signal handler, which interrupts the loop, maybe while it holds the agent's lock."""
-    stop = threading.Event()
-    reset = threading.Event()
-
-    def resetter() -> None:
-        while not stop.is_set():
-            if reset.wait(0.2):
-                reset.clear()
-                on_reset()
-
-    def on_stop(signum: int, frame: object) -> None:
-        stop.set()
-
-    def on_usr1(signum: int, frame: object) -> None:
-        reset.set()
-
-    signal.signal(signal.SIGINT, on_stop)
-    signal.signal(signal.SIGTERM, on_stop)
-    signal.signal(signal.SIGUSR1, on_usr1)
-    threading.Thread(target=resetter, name="bench-reset", daemon=True).start()
-    return stop
 
 
 def sigterm_as_interrupt() -> None:

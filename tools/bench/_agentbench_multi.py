@@ -35,7 +35,7 @@ import time
 from typing import Any
 
 import zenoh
-from _agentbench_common import worker_signals
+from _worker_signals import worker_signals
 
 from fleet.agent import Agent
 from fleet.bus import isolated_config

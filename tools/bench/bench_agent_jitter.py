@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import os
 import platform
@@ -60,6 +61,7 @@ import signal
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -182,10 +184,36 @@ def _spawn_groups(
     return procs, ports
 
 
+@dataclass(frozen=True)
+class AgentSetup:
+    """How one agents row runs them (the row lists of the command line multiply into
+    these): agents per worker process and whether they share a session, the loops'
+    SCHED_FIFO priority, the GC freeze, the emulator's priority and its processes."""
+
+    per_process: int = 1
+    shared: bool = False
+    rt_priority: int = 0
+    gc_freeze: bool = True
+    emulator_rt: int = 0
+    emulator_shards: int = 1
+
+    @property
+    def label(self) -> str:
+        """The row's name in the table: ``agents/4s rt20 emu/2`` and so on."""
+        k = self.per_process
+        return (
+            ("agents" if k == 1 else f"agents/{k}")
+            + ("s" if self.shared and k > 1 else "")
+            + (f" rt{self.rt_priority}" if self.rt_priority else "")
+            + ("" if self.gc_freeze else " no-gc-freeze")
+            + (f" emu-rt{self.emulator_rt}" if self.emulator_rt else "")
+            + (f" emu/{self.emulator_shards}" if self.emulator_shards > 1 else "")
+        )
+
+
 def run_agents(
-    n: int, rate: float, duration_s: float, settle_s: float, per_process: int = 1,
-    rt_priority: int = 0, shared: bool = False, multi_extra: tuple[str, ...] = (),
-    gc_freeze: bool = True, emulator_rt: int = 0, emulator_shards: int = 1,
+    n: int, rate: float, duration_s: float, settle_s: float,
+    setup: AgentSetup = AgentSetup(), multi_extra: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"agentbench-jitter-{n}-")
     name = f"jitbench{os.getpid()}n{n}"
@@ -195,26 +223,27 @@ def run_agents(
     observer: c.DiagObserver | None = None
     ids = [f"r{i + 1}" for i in range(n)]
     lifetime = 2 * START_BUDGET_S + settle_s + duration_s + 60.0  # the safety net
-    freeze = () if gc_freeze else ("--no-gc-freeze",)
+    freeze = () if setup.gc_freeze else ("--no-gc-freeze",)
     try:
         devices = _start_emulators(group, workdir, name, n, rate, lifetime + 60.0,
-                                   emulator_shards)
-        if emulator_rt:
+                                   setup.emulator_shards)
+        if setup.emulator_rt:
             for emulator in (p for p in group.procs if p.name.startswith("emulator")):
-                _threads_fifo(emulator.popen.pid, emulator_rt)
+                _threads_fifo(emulator.popen.pid, setup.emulator_rt)
 
         def argv_for(i: int, port: int) -> list[str]:
-            return c.agent_argv(cfg_path, ids[i], devices, port, lifetime, rt_priority,
-                                gc_freeze)
+            return c.agent_argv(cfg_path, ids[i], devices, port, lifetime, setup.rt_priority,
+                                setup.gc_freeze)
 
         t0 = time.monotonic()
-        if per_process == 1:
+        if setup.per_process == 1:
             procs, ports, restarts = _spawn_chain(group, n, argv_for, 60.0)
         else:
             restarts = 0
-            procs, ports = _spawn_groups(group, cfg_path, ids, devices, per_process,
-                                         lifetime, 60.0 + 10.0 * per_process, rt_priority,
-                                         shared, (*multi_extra, *freeze))
+            k = setup.per_process
+            procs, ports = _spawn_groups(group, cfg_path, ids, devices, k, lifetime,
+                                         60.0 + 10.0 * k, setup.rt_priority, setup.shared,
+                                         (*multi_extra, *freeze))
         c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
@@ -250,19 +279,14 @@ def run_agents(
         for r in fresh
     ]
     return {
-        "kind": ("agents" if per_process == 1 else f"agents/{per_process}")
-        + ("s" if shared and per_process > 1 else "")
-        + (f" rt{rt_priority}" if rt_priority else "")
-        + ("" if gc_freeze else " no-gc-freeze")
-        + (f" emu-rt{emulator_rt}" if emulator_rt else "")
-        + (f" emu/{emulator_shards}" if emulator_shards > 1 else ""),
-        "agents_per_process": per_process,
-        "emulator_rt": emulator_rt,
-        "emulator_shards": emulator_shards,
-        "gc_freeze": gc_freeze,
-        "shared_session": shared and per_process > 1,
-        "multi_options": list(multi_extra) if per_process > 1 else [],
-        "rt_priority": rt_priority,
+        "kind": setup.label,
+        "agents_per_process": setup.per_process,
+        "emulator_rt": setup.emulator_rt,
+        "emulator_shards": setup.emulator_shards,
+        "gc_freeze": setup.gc_freeze,
+        "shared_session": setup.shared and setup.per_process > 1,
+        "multi_options": list(multi_extra) if setup.per_process > 1 else [],
+        "rt_priority": setup.rt_priority,
         "robots": n,
         "rate_hz": rate,
         "duration_s": duration_s,
@@ -472,6 +496,15 @@ def _groupings(text: str) -> list[tuple[int, bool]]:
     return out
 
 
+def _row_list(
+    p: argparse.ArgumentParser, flag: str, parse: Any, default: object, metavar: str,
+    what: str,
+) -> None:
+    """An option whose comma list makes rows of its own, run side by side."""
+    p.add_argument(flag, type=parse, default=[default], metavar=metavar,
+                   help=f"{what}; comma list, each a row of its own, side by side")
+
+
 def _on_off(text: str) -> list[bool]:
     words = {"on": True, "off": False}
     try:
@@ -511,11 +544,9 @@ def main(argv: list[str] | None = None) -> int:
         "demo runs them; K > 1: tools/bench/_agentbench_multi.py, K agents on threads, "
         "each with its own Zenoh session; Ks: the K sharing one session)",
     )
-    p.add_argument(
-        "--rt-priority", type=_ints, default=[0], metavar="P,...",
-        help="the agents' loop threads' SCHED_FIFO priority (fleet agent --rt-priority; "
-        "comma list, each a row of its own, side by side; 0: normal scheduling)",
-    )
+    _row_list(p, "--rt-priority", _ints, 0, "P,...",
+              "the agents' loop threads' SCHED_FIFO priority (fleet agent --rt-priority; "
+              "0: normal scheduling)")
     p.add_argument(
         "--switch-interval", type=float, default=0.0, metavar="S",
         help="K > 1 rows: the workers' GIL switch interval (sys.setswitchinterval; "
@@ -531,22 +562,15 @@ def main(argv: list[str] | None = None) -> int:
         help="K > 1 rows: the agents take their neighbours' States from a ring at each "
         "tick (Agent(states_at_tick=True)) instead of on Zenoh's threads",
     )
-    p.add_argument(
-        "--gc-freeze", type=_on_off, default=[True], metavar="on,off",
-        help="whether the agents freeze the garbage collector's view of what they made "
-        "while starting (Agent(freeze_gc=...), on in fleet agent); comma list, each a row "
-        "of its own, side by side",
-    )
-    p.add_argument(
-        "--emulator-rt", type=_ints, default=[0], metavar="P,...",
-        help="every thread of the emulator SCHED_FIFO at P once it is up (0: normal), as "
-        "hardware is never late for the agents; comma list, each a row of its own",
-    )
-    p.add_argument(
-        "--emulator-shards", type=_ints, default=[1], metavar="K,...",
-        help="the robots' boards and tags served by K fleet emulate processes, a block "
-        "each (one interpreter runs out at about 32 robots); comma list, rows side by side",
-    )
+    _row_list(p, "--gc-freeze", _on_off, True, "on,off",
+              "whether the agents freeze the garbage collector's view of what they made "
+              "while starting (Agent(freeze_gc=...), on in fleet agent)")
+    _row_list(p, "--emulator-rt", _ints, 0, "P,...",
+              "every thread of the emulator SCHED_FIFO at P once it is up (0: normal), as "
+              "hardware is never late for the agents")
+    _row_list(p, "--emulator-shards", _ints, 1, "K,...",
+              "the robots' boards and tags served by K fleet emulate processes, a block "
+              "each (one interpreter runs out at about 32 robots)")
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
     args = p.parse_args(argv)
@@ -564,25 +588,22 @@ def main(argv: list[str] | None = None) -> int:
                     "every": ["all", "ring", "pub-only"],
                     "none": [],
                 }[args.baseline]
-                kinds = [BARE_KINDS[x] for x in subs] + (
-                    [] if args.no_agents
-                    else [f"agents/{k}/{int(sh)}/{rt}/{int(fz)}/{erp}/{es}"
-                          for k, sh in args.per_process for rt in args.rt_priority
-                          for fz in args.gc_freeze for erp in args.emulator_rt
-                          for es in args.emulator_shards])
-                by_kind = {v: k for k, v in BARE_KINDS.items()}
-                for kind in kinds:
+                setups = [] if args.no_agents else [
+                    AgentSetup(k, sh, rt, fz, erp, es)
+                    for (k, sh), rt, fz, erp, es in itertools.product(
+                        args.per_process, args.rt_priority, args.gc_freeze, args.emulator_rt,
+                        args.emulator_shards)
+                ]
+                todo: list[str | AgentSetup] = [*subs, *setups]
+                for what in todo:
+                    kind = what.label if isinstance(what, AgentSetup) else BARE_KINDS[what]
                     c.log(f"{kind}, {n} at {rate:g} Hz")
                     try:
-                        if kind.startswith("agents/"):
-                            k, sh, rt, fz, erp, es = (int(x) for x in kind.split("/")[1:])
-                            rows.append(run_agents(n, rate, args.duration, args.settle, k, rt,
-                                                   bool(sh), _multi_options(args), bool(fz),
-                                                   erp, es))
+                        if isinstance(what, AgentSetup):
+                            rows.append(run_agents(n, rate, args.duration, args.settle, what,
+                                                   _multi_options(args)))
                         else:
-                            rows.append(
-                                run_bare(n, rate, args.duration, args.settle, by_kind[kind])
-                            )
+                            rows.append(run_bare(n, rate, args.duration, args.settle, what))
                     except RuntimeError as exc:  # this row failed; the others still run
                         c.log(f"  FAILED: {exc}")
                         rows.append({"kind": kind, "robots": n, "rate_hz": rate, "error": str(exc)})
