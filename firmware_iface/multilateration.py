@@ -152,6 +152,29 @@ def _linear_start(a: FloatArray, r: FloatArray, z: float | None, below: bool) ->
     return np.asarray(mean + uv @ basis + side * h * normal, dtype=np.float64)
 
 
+# Gauss-Newton stops once a step moves the tag less than this: a nanometre is far below
+# the tags' millimetre ranges, and iterating on to round-off only costs time (the
+# emulated tags solve 10 fixes a second each).
+_STEP_TOL_M = 1e-9
+
+
+def _distances(p: FloatArray, a: FloatArray) -> FloatArray:
+    d = p - a
+    out: FloatArray = np.sqrt(np.einsum("ij,ij->i", d, d))
+    return out
+
+
+def _gauss_newton_step(jac: FloatArray, residual: FloatArray) -> FloatArray:
+    # The normal equations are a third of lstsq's cost for these 3- or 2-column systems;
+    # lstsq (SVD) only where they are singular, as with a tag at the anchors' height.
+    jt = jac.T
+    try:
+        return np.asarray(np.linalg.solve(jt @ jac, jt @ -residual), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        step, *_ = np.linalg.lstsq(jac, -residual, rcond=None)
+        return np.asarray(step, dtype=np.float64)
+
+
 def _refine(
     a: FloatArray, r: FloatArray, p0: FloatArray, fixed_z: bool, max_iterations: int
 ) -> tuple[FloatArray, int]:
@@ -159,19 +182,25 @@ def _refine(
     p = p0.copy()
 
     def cost(x: FloatArray) -> float:
-        return float(np.sum((r - np.linalg.norm(x - a, axis=1)) ** 2))
+        e = r - _distances(x, a)
+        return float(e @ e)
 
     current = cost(p)
     iterations = 0
     for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported to the caller
         d = p - a
-        dist = np.linalg.norm(d, axis=1)
+        dist = np.sqrt(np.einsum("ij,ij->i", d, d))
         dist = np.where(dist < 1e-12, 1e-12, dist)
         residual = r - dist
         jac = -(d / dist[:, None])[:, free]
-        step, *_ = np.linalg.lstsq(jac, -residual, rcond=None)
+        step = _gauss_newton_step(jac, residual)
+        if not np.all(np.isfinite(step)):
+            break
         full = np.zeros(3)
         full[free] = step
+        size = math.sqrt(float(full @ full))
+        if size < max(_STEP_TOL_M, 1e-12 * math.sqrt(float(p @ p))):
+            break  # converged: the line search would only halve a round-off step
         t = 1.0
         while t > 1e-6:
             trial = p + t * full
@@ -182,7 +211,7 @@ def _refine(
         else:
             break  # no descent left: at the minimum to round-off
         p, previous, current = trial, current, trial_cost
-        if np.linalg.norm(t * full) < 1e-12 * max(1.0, float(np.linalg.norm(p))):
+        if t * size < max(_STEP_TOL_M, 1e-12 * math.sqrt(float(p @ p))):
             break
         if previous - current <= 1e-30:
             break
@@ -194,7 +223,7 @@ def _solve(
 ) -> tuple[FloatArray, float, int]:
     p0 = _linear_start(a, r, z, below)
     p, iterations = _refine(a, r, p0, z is not None, max_iterations)
-    residual = r - np.linalg.norm(p - a, axis=1)
+    residual = r - _distances(p, a)
     return p, float(np.sqrt(np.mean(residual**2))), iterations
 
 

@@ -279,6 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
         'port and write {"emulator_control": "127.0.0.1:PORT"} here (atomically, before '
         "--devices-json; removed at exit), for python -m sim_hw.emulator_control",
     )
+    em.add_argument(
+        "--serving",
+        choices=("loop", "threads"),  # sim_hw.emulator.SERVING_MODES, not imported here
+        default="loop",
+        help="loop (default): one thread serves every device and steps the world; "
+        "threads: a thread per device and one for the world (the same bytes, more CPU)",
+    )
     em.set_defaults(func=cmd_emulate)
 
     ag = sub.add_parser(
@@ -899,6 +906,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         world_config=world_config,
         seed=args.seed,
         speed=args.speed,
+        serving=args.serving,
     )
 
     # The first SIGINT/SIGTERM raises _StopSignal out of whatever runs (start, the wait);

@@ -1,12 +1,16 @@
 """The whole emulated fleet: one world, and a motor board and a UWB tag per robot.
 
 :class:`FleetEmulator` puts every robot in one :class:`~sim_hw.world.World`, steps it in
-real time with a :class:`~sim_hw.world.WorldClock`, and gives each robot an
-:class:`~sim_hw.motor_board.EmulatedMotorBoard` (wheel setpoints in, encoders out) and an
-:class:`~sim_hw.uwb_tag.EmulatedUwbTag` that measures the robot's true world position at
-the tag's height. Each device sits behind its own pseudo-terminal; clients open the
-stable symlinks ``<dir>/<id>-motor`` and ``<dir>/<id>-uwb``, all in one temporary
-directory made by :meth:`FleetEmulator.start` and removed by :meth:`FleetEmulator.stop`.
+real time, and gives each robot an :class:`~sim_hw.motor_board.EmulatedMotorBoard`
+(wheel setpoints in, encoders out) and an :class:`~sim_hw.uwb_tag.EmulatedUwbTag` that
+measures the robot's true world position at the tag's height. By default
+(``serving="loop"``) one :class:`~sim_hw.device_loop.DeviceLoop` thread serves every
+device and steps the world; ``serving="threads"`` gives each device a thread of its own
+and the world a :class:`~sim_hw.world.WorldClock` (the same bytes and timing, at more
+CPU for a fleet: ``tools/bench/bench_emulator.py``). Each device sits behind its own
+pseudo-terminal; clients open the stable symlinks ``<dir>/<id>-motor`` and
+``<dir>/<id>-uwb``, all in one temporary directory made by :meth:`FleetEmulator.start`
+and removed by :meth:`FleetEmulator.stop`.
 
 Like the rest of ``sim_hw`` this knows nothing of the fleet's configuration: it takes
 plain :class:`EmulatedRobot` records and anchor tuples, so ``fleet`` can build it from a
@@ -41,11 +45,13 @@ from typing import Self
 
 import numpy as np
 
+from sim_hw.device_loop import DeviceLoop
 from sim_hw.motor_board import EmulatedMotorBoard
 from sim_hw.uwb_tag import EmulatedUwbTag, PositionSource
 from sim_hw.world import World, WorldClock, WorldConfig
 
 __all__ = [
+    "SERVING_MODES",
     "DeviceKind",
     "EmulatedRobot",
     "FleetEmulator",
@@ -54,6 +60,8 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
+
+SERVING_MODES = ("loop", "threads")
 
 # Ids become file names in the device directory: no separators, no hidden files.
 _ID_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
@@ -131,6 +139,7 @@ class FleetEmulator:
     world's true ranges and the tags' measurements use the same ones. ``rate_hz`` is the
     world clock's step rate, ``speed`` its speed-up over the wall clock. The ``uwb_*``
     options are the tags' noise model (:class:`~sim_hw.uwb_tag.EmulatedUwbTag`).
+    ``serving`` is one of :data:`SERVING_MODES` (the module docstring).
     """
 
     def __init__(
@@ -145,7 +154,10 @@ class FleetEmulator:
         uwb_sigma_m: float = 0.07,
         uwb_nlos_probability: float = 0.0,
         uwb_nlos_bias_m: tuple[float, float] = (0.3, 1.0),
+        serving: str = "loop",
     ) -> None:
+        if serving not in SERVING_MODES:
+            raise ValueError(f"serving must be one of {', '.join(SERVING_MODES)}, got {serving!r}")
         if not robots:
             raise ValueError("FleetEmulator needs at least one robot")
         seen: set[str] = set()
@@ -180,7 +192,12 @@ class FleetEmulator:
             starts=[(*r.start_xy, r.heading) for r in robots],
             seed=derive_seed(seed, 0, DeviceKind.WORLD),
         )
-        self.clock = WorldClock(self.world, rate_hz=rate_hz, speed=speed)
+        self.serving = serving
+        self.clock: DeviceLoop | WorldClock = (
+            DeviceLoop(self.world, rate_hz=rate_hz, speed=speed, name="sim_hw-emulator")
+            if serving == "loop"
+            else WorldClock(self.world, rate_hz=rate_hz, speed=speed)
+        )
         self._index = {r.id: i for i, r in enumerate(robots)}
         self._boards: dict[str, EmulatedMotorBoard] = {}
         self._tags: dict[str, EmulatedUwbTag] = {}
@@ -204,11 +221,11 @@ class FleetEmulator:
                     )
                     # Registered before starting, so stop() also cleans a half-started one.
                     self._boards[robot.id] = board
-                    board.start()
+                    self._serve(board)
                 if robot.uwb:
                     tag = self._make_tag(i, robot)
                     self._tags[robot.id] = tag
-                    tag.start()
+                    self._serve(tag)
             self.clock.start()
         except BaseException:
             self.stop()
@@ -244,6 +261,11 @@ class FleetEmulator:
             shutil.rmtree(self._dir, ignore_errors=True)
         if errors:
             raise errors[0]
+
+    def _serve(self, device: EmulatedMotorBoard | EmulatedUwbTag) -> None:
+        if isinstance(self.clock, DeviceLoop):
+            device.serve_on(self.clock)
+        device.start()
 
     def __enter__(self) -> Self:
         return self.start()

@@ -3,9 +3,11 @@
 :class:`PtyDevice` is a device behind a real pty: a stable symlink :attr:`path` (in a
 temporary directory unless ``link_dir`` is given) that is re-pointed atomically at
 each new pty, a raw slave and a non-blocking master, and one serving thread that owns
-the fds. Other threads never touch the fds: they queue an operation with
-:meth:`_control` and wake the thread through a pipe, so nothing is closed under its
-``select()``. :meth:`unplug` / :meth:`replug` take the pty away and bring a new one.
+the fds: the device's own, or a :class:`~sim_hw.device_loop.DeviceLoop` shared with
+other devices (:meth:`PtyDevice.serve_on`). Other threads never touch the fds: they
+queue an operation with :meth:`_control` and wake the serving thread through a pipe,
+so nothing is closed under its ``select()``. :meth:`unplug` / :meth:`replug` take the
+pty away and bring a new one.
 
 Output goes through a timed write queue and a byte-level fault filter
 (:class:`ByteFaults`): every ``drop_every``-th counted write is not sent, every
@@ -35,7 +37,10 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import ClassVar, Generic, Self, TypeVar
+from typing import TYPE_CHECKING, ClassVar, Generic, Self, TypeVar
+
+if TYPE_CHECKING:
+    from sim_hw.device_loop import DeviceLoop
 
 __all__ = ["ByteFaults", "PtyDevice", "PtyNames"]
 
@@ -110,6 +115,9 @@ class PtyDevice(Generic[F]):
         self.pty_path: str | None = None
         self._wake_r, self._wake_w = -1, -1
         self._thread: threading.Thread | None = None
+        self._loop: DeviceLoop | None = None
+        # Bumped at every plug and unplug: a shared loop re-registers the new master.
+        self.plug_generation = 0
 
     # ------------------------------------------------------------- lifecycle
 
@@ -120,15 +128,29 @@ class PtyDevice(Generic[F]):
             raise RuntimeError(f"the emulated {self._names.what} has no device path before start()")
         return str(self._dir / self._name)
 
+    def serve_on(self, loop: DeviceLoop) -> Self:
+        """Be served by ``loop`` (one thread for many devices) instead of a thread of its own.
+
+        Call before :meth:`start`.
+        """
+        if self._thread is not None or self._started_on_loop():
+            raise RuntimeError(f"{self._names.what} already started")
+        self._loop = loop
+        return self
+
     def start(self) -> Self:
         """Open the pty, point :attr:`path` at it and start serving."""
-        if self._thread is not None:
+        if self._thread is not None or self._started_on_loop():
             raise RuntimeError(f"{self._names.what} already started")
         if self._dir is None:
             self._dir = Path(tempfile.mkdtemp(prefix=self._names.dir_prefix))
-        self._wake_r, self._wake_w = os.pipe()
+        if self._loop is None:
+            self._wake_r, self._wake_w = os.pipe()
         self._plug()
         self._on_start()
+        if self._loop is not None:
+            self._loop.add(self)
+            return self
         self._thread = threading.Thread(
             target=self._run, name=f"{self._names.thread} {self.path}", daemon=True
         )
@@ -136,11 +158,16 @@ class PtyDevice(Generic[F]):
         return self
 
     def stop(self) -> None:
-        """Stop the thread, close the pty, remove the device path (idempotent)."""
+        """Stop serving, close the pty, remove the device path (idempotent)."""
         if self._thread is not None:
             self._control("stop")
             self._thread.join(2.0)
             self._thread = None
+        elif self._loop is not None and self._loop.serves(self):
+            if self._loop.running:
+                self._control("stop")  # the loop lets go of the fds before it answers
+            else:
+                self._loop.discard(self)
         self._unplug()
         for fd in (self._wake_r, self._wake_w):
             if fd >= 0:
@@ -180,15 +207,26 @@ class PtyDevice(Generic[F]):
             self._byte_faults = faults
             self._fault_count = 0
 
+    def _started_on_loop(self) -> bool:
+        return self._loop is not None and self._loop.serves(self)
+
+    def _serving(self) -> bool:
+        if self._loop is not None:
+            return self._loop.running and self._loop.serves(self)
+        return self._thread is not None and self._thread.is_alive()
+
     def _control(self, op: str, arg: object = None, timeout_s: float = 2.0) -> None:
         # The serving thread owns the fds (and the device state); other threads only
         # queue operations for it, so nothing is closed under its select().
-        if self._thread is None or not self._thread.is_alive():
+        if not self._serving():
             raise RuntimeError(f"the {self._names.what} is not running")
         done = threading.Event()
         with self._lock:
             self._ops.append((op, arg, done))
-        os.write(self._wake_w, b"x")
+        if self._loop is not None:
+            self._loop.wake()
+        else:
+            os.write(self._wake_w, b"x")
         if not done.wait(timeout_s):
             raise RuntimeError(f"the emulated {self._names.what} did not {op} within {timeout_s} s")
 
@@ -207,6 +245,7 @@ class PtyDevice(Generic[F]):
             tmp.unlink()
         os.symlink(self.pty_path, tmp)
         os.replace(tmp, self.path)
+        self.plug_generation += 1
         self._logger.debug("%s -> %s", self.path, self.pty_path)
 
     def _unplug(self) -> None:
@@ -218,6 +257,8 @@ class PtyDevice(Generic[F]):
         for fd in (self._master, self._slave):
             if fd is not None:
                 os.close(fd)
+        if self._master is not None:
+            self.plug_generation += 1
         self._master = self._slave = None
         self.pty_path = None
         self._out.clear()
@@ -230,20 +271,29 @@ class PtyDevice(Generic[F]):
     def _serve_forever(self) -> None:
         while True:
             fds = [self._wake_r] + ([self._master] if self._master is not None else [])
-            deadlines = self._deadlines_ns()
-            if self._out:
-                deadlines.append(self._out[0][0])
-            timeout = max(0.0, (min(deadlines) - time.monotonic_ns()) / 1e9) if deadlines else None
+            due = self._next_due_ns()
+            timeout = None if due is None else max(0.0, (due - time.monotonic_ns()) / 1e9)
             readable, _, _ = select.select(fds, [], [], timeout)
             if self._wake_r in readable:
                 os.read(self._wake_r, 64)
-                if self._run_ops():
+                stops = self._run_ops()
+                if stops:
+                    for done in stops:
+                        done.set()
                     return
-            chunk = None
-            if self._master is not None and self._master in readable:
-                chunk = self._read()
-            self._on_input(chunk)
-            self._flush()
+            self._turn(self._master is not None and self._master in readable)
+
+    def _turn(self, readable: bool) -> None:
+        """One turn of serving: read what is there, run the protocol and timers, write."""
+        self._on_input(self._read() if readable else None)
+        self._flush()
+
+    def _next_due_ns(self) -> int | None:
+        """When the serving thread must run a turn even if nothing is read (monotonic ns)."""
+        deadlines = self._deadlines_ns()
+        if self._out:
+            deadlines.append(self._out[0][0])
+        return min(deadlines) if deadlines else None
 
     def _read(self) -> bytes | None:
         """What the master has (b"" on a hang-up), or None when nothing was there."""
@@ -257,14 +307,17 @@ class PtyDevice(Generic[F]):
                 raise
             return b""
 
-    def _run_ops(self) -> bool:
+    def _run_ops(self) -> list[threading.Event]:
+        """Run the queued operations; the events of the "stop" ones, for the server to
+        set once it has let go of the device (none: keep serving)."""
         with self._lock:
             ops, self._ops = self._ops, []
-        stop = False
+        stops: list[threading.Event] = []
         for op, arg, done in ops:
             if op == "stop":
-                stop = True
-            elif op == "unplug":
+                stops.append(done)
+                continue
+            if op == "unplug":
                 if self._master is not None:
                     self._unplug()
                     self._reset_input()
@@ -274,7 +327,7 @@ class PtyDevice(Generic[F]):
             else:
                 self._on_op(op, arg)
             done.set()
-        return stop
+        return stops
 
     def _deadlines_ns(self) -> list[int]:
         """When the device's own timers want the serving thread (monotonic ns)."""

@@ -71,6 +71,7 @@ import numpy.typing as npt
 __all__ = [
     "DEFAULT_ANCHORS",
     "WHEEL_ANGLES_RAD",
+    "RealtimeSchedule",
     "RobotState",
     "World",
     "WorldClock",
@@ -598,6 +599,58 @@ def _ticks(angle: FloatArray, ticks_per_rev: int) -> npt.NDArray[np.int32]:
 # --------------------------------------------------------------------------- real time
 
 
+class RealtimeSchedule:
+    """When the world's next step is due on ``clock``, and the catch-up rule.
+
+    Steps are scheduled against the clock (the ``k``-th at ``start + k * period``), not
+    slept one after the other, so the rate does not drift. A late stepper takes the
+    missed steps back to back; once it is more than ``max_catchup_s`` of wall time
+    behind, :meth:`drop_backlog_if_behind` drops the backlog (logged), and simulated time
+    falls behind the wall clock instead of racing to catch up. Shared by
+    :func:`run_realtime` (a thread that only steps) and
+    :class:`sim_hw.device_loop.DeviceLoop` (which steps between serving devices).
+    """
+
+    def __init__(
+        self,
+        rate_hz: float,
+        speed: float = 1.0,
+        *,
+        max_catchup_s: float = 0.25,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0.0):
+            raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
+        if math.isnan(speed) or speed <= 0.0:
+            raise ValueError(f"speed must be > 0, got {speed!r}")
+        self.dt = 1.0 / rate_hz
+        self.period = self.dt / speed  # 0.0 for speed=math.inf: as fast as possible
+        self.max_catchup_s = max_catchup_s
+        self.clock = clock
+        self._start = clock()
+        self._due = 0
+
+    @property
+    def next_at(self) -> float:
+        """The clock time the next step is due."""
+        return self._start + self._due * self.period
+
+    def taken(self) -> None:
+        """One step was taken."""
+        self._due += 1
+
+    def drop_backlog_if_behind(self, now: float, world_time_s: float) -> bool:
+        """Drop the backlog (and log it) when more than ``max_catchup_s`` behind at ``now``."""
+        behind = now - self.next_at
+        if behind <= self.max_catchup_s:
+            return False
+        _log.warning(
+            "world clock %.3f s behind at t=%.3f s; dropping the backlog", behind, world_time_s
+        )
+        self._start, self._due = now, 0
+        return True
+
+
 def run_realtime(
     world: World,
     rate_hz: float,
@@ -607,41 +660,26 @@ def run_realtime(
     max_catchup_s: float = 0.25,
     clock: Callable[[], float] = time.monotonic,
 ) -> int:
-    """Step ``world`` by ``1 / rate_hz`` at ``rate_hz * speed`` ticks per wall second.
+    """Step ``world`` by ``1 / rate_hz`` at ``rate_hz * speed`` steps per wall second.
 
-    Blocks until ``stop_event`` is set and returns the number of ticks taken. Ticks are
-    scheduled against ``clock`` (``time.monotonic``), not slept one after the other, so
-    the rate does not drift. A late loop takes the missed ticks back to back; once it is
-    more than ``max_catchup_s`` of wall time behind, it drops the backlog (logged), and
-    simulated time falls behind the wall clock instead of racing to catch up.
-    ``speed=math.inf`` steps as fast as possible.
+    Blocks until ``stop_event`` is set and returns the number of steps taken, on the
+    schedule and catch-up rule of :class:`RealtimeSchedule`. ``speed=math.inf`` steps as
+    fast as possible.
     """
-    if not (math.isfinite(rate_hz) and rate_hz > 0.0):
-        raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
-    if math.isnan(speed) or speed <= 0.0:
-        raise ValueError(f"speed must be > 0, got {speed!r}")
-    dt = 1.0 / rate_hz
-    period = dt / speed
+    schedule = RealtimeSchedule(rate_hz, speed, max_catchup_s=max_catchup_s, clock=clock)
     ticks = 0
-    start = clock()
-    due = 0
     while not stop_event.is_set():
-        world.step(dt)
+        world.step(schedule.dt)
         ticks += 1
-        due += 1
-        if period == 0.0:
+        schedule.taken()
+        if schedule.period == 0.0:
             continue
         now = clock()
-        wait = start + due * period - now
+        wait = schedule.next_at - now
         if wait > 0.0:
             stop_event.wait(wait)
-        elif -wait > max_catchup_s:
-            _log.warning(
-                "world clock %.3f s behind at t=%.3f s; dropping the backlog",
-                -wait,
-                world.time_s,
-            )
-            start, due = now, 0
+        else:
+            schedule.drop_backlog_if_behind(now, world.time_s)
     return ticks
 
 

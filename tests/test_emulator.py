@@ -51,10 +51,13 @@ class Fleet:
     tags: dict[str, UwbTag]
 
 
-@pytest.fixture
-def fleet3() -> Iterator[Fleet]:
+@pytest.fixture(params=["loop", "threads"])
+def fleet3(request: pytest.FixtureRequest) -> Iterator[Fleet]:
+    """Three robots, served by one DeviceLoop (the default) or a thread per device."""
     threads_before = set(threading.enumerate())
-    emu = FleetEmulator([EmulatedRobot(rid, xy) for rid, xy in STARTS.items()], seed=7)
+    emu = FleetEmulator(
+        [EmulatedRobot(rid, xy) for rid, xy in STARTS.items()], seed=7, serving=request.param
+    )
     motors: dict[str, MotorBoard] = {}
     tags: dict[str, UwbTag] = {}
     try:
@@ -206,6 +209,8 @@ def test_partial_devices_and_bad_robots() -> None:
             FleetEmulator(robots)
     with pytest.raises(ValueError, match="3 anchors"):
         FleetEmulator([EmulatedRobot("r1", (1.0, 1.0))], [("a1", (0.0, 0.0, 2.0))])
+    with pytest.raises(ValueError, match="serving must be one of loop, threads"):
+        FleetEmulator([EmulatedRobot("r1", (1.0, 1.0))], serving="processes")
 
 
 def test_seeds_are_derived_and_deterministic() -> None:

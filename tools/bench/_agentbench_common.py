@@ -13,6 +13,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -258,7 +259,7 @@ def read_json_stdout(proc: Proc, timeout_s: float) -> dict[str, Any] | None:
 
 def start_emulator(
     group: ProcGroup, config: Path, lifetime_s: float, timeout_s: float = 30.0,
-    name: str = "emulator",
+    name: str = "emulator", extra: Sequence[str] = (),
 ) -> dict[str, Any]:
     """``fleet emulate --devices-json`` in its own process; the devices map once ready.
     ``lifetime_s`` is its ``--duration``: a safety net should we be killed by SIGKILL.
@@ -277,6 +278,7 @@ def start_emulator(
             str(devices),
             "--duration",
             f"{lifetime_s:g}",
+            *extra,
         ],
     )
     deadline = time.monotonic() + timeout_s
@@ -288,6 +290,40 @@ def start_emulator(
             raise RuntimeError(f"fleet emulate exited ({proc.popen.returncode}):\n{proc.tail()}")
         time.sleep(0.05)
     raise RuntimeError(f"fleet emulate wrote no devices in {timeout_s:g} s:\n{proc.tail()}")
+
+
+def log_sizes(log_paths: Sequence[Path]) -> dict[Path, int]:
+    """Each log's size now: where a later :func:`world_behind` starts or ends."""
+    sizes = {}
+    for path in log_paths:
+        with contextlib.suppress(OSError):
+            sizes[path] = path.stat().st_size
+    return sizes
+
+
+def world_behind(
+    log_paths: Sequence[Path],
+    since: dict[Path, int] | None = None,
+    until: dict[Path, int] | None = None,
+) -> dict[str, float]:
+    """How often the emulator's world clock fell more than 0.25 s behind the wall clock
+    and dropped its backlog (sim_hw.world.RealtimeSchedule logs each), and the seconds
+    dropped: where it did, the emulated robots were not real-time. Over the whole run,
+    or between two :func:`log_sizes` (the measurement window)."""
+    times = 0
+    dropped = 0.0
+    for log_path in log_paths:
+        data = b""
+        with contextlib.suppress(OSError):
+            data = log_path.read_bytes()
+        start = (since or {}).get(log_path, 0)
+        end = (until or {}).get(log_path, len(data))
+        for line in data[start:end].decode(errors="replace").splitlines():
+            m = re.search(r"world clock ([0-9.]+) s behind", line)
+            if m:
+                times += 1
+                dropped += float(m.group(1))
+    return {"times": times, "dropped_s": round(dropped, 3)}
 
 
 def make_workdir(prefix: str) -> Path:

@@ -34,6 +34,7 @@ import threading
 import time
 from typing import Any
 
+import _thread_cpu
 import zenoh
 from _worker_signals import worker_signals
 
@@ -72,10 +73,12 @@ def main(argv: list[str] | None = None) -> int:
         for s in specs
     ]
     errors: dict[str, str] = {}
+    window: dict[str, Any] = {"t": time.monotonic(), "threads": _thread_cpu.snapshot()}
 
     def reset() -> None:
         for agent in agents:
             agent.reset_timing()
+        window.update(t=time.monotonic(), threads=_thread_cpu.snapshot())
 
     stop = worker_signals(reset)
 
@@ -91,6 +94,11 @@ def main(argv: list[str] | None = None) -> int:
                for a in agents]
     for t in threads:
         t.start()
+    # The window's thread CPU is taken at the stop signal, while every thread still runs.
+    while not stop.wait(0.2) and any(t.is_alive() for t in threads):
+        pass
+    thread_cpu = _thread_cpu.by_kind(window["threads"], _thread_cpu.snapshot())
+    window_s = time.monotonic() - window["t"]
     for t in threads:
         t.join()
     stop.set()
@@ -104,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
             for a in agents
         ],
         "error": "; ".join(f"{k}: {v}" for k, v in errors.items()) or None,
+        # seconds of CPU per thread kind from the last SIGUSR1 to the stop signal
+        "thread_cpu_s": thread_cpu,
+        "thread_cpu_window_s": window_s,
     }
     sys.stdout.write(json.dumps(out) + "\n")
     sys.stdout.flush()

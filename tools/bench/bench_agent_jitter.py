@@ -41,8 +41,9 @@ emulator, the N workers); the 1-minute load average at the start (it lags: it st
 shows a previous heavy row for a minute or two). Notes after a row: the robots not
 driving at the end and why; the longest garbage-collector pause an agent reported
 (``loop.gc``); and how often the emulator's world clock fell more than 0.25 s behind
-and dropped its backlog (then the emulated robots were not real-time, and the row says
-nothing about a real fleet of that size).
+and dropped its backlog, over the whole run (start-up included) and in the window (if
+it did in the window, the emulated robots were not real-time, and the row says nothing
+about a real fleet of that size).
 
 Targets: agents, 16 at 100 Hz: p99 (max over agents) < 1 ms. Bare zenoh, 32 at
 100 Hz: p99 < 0.1 ms, using about one core.
@@ -51,12 +52,10 @@ Targets: agents, 16 at 100 Hz: p99 (max over agents) < 1 ms. Bare zenoh, 32 at
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
 import os
 import platform
-import re
 import signal
 import statistics
 import sys
@@ -184,6 +183,18 @@ def _spawn_groups(
     return procs, ports
 
 
+def _thread_cpu_per_agent(results: list[dict[str, Any] | None], n: int) -> dict[str, float]:
+    """The multi-workers' CPU by thread kind (tools/bench/_thread_cpu.py), in ms per
+    agent per second, largest first."""
+    total: dict[str, float] = {}
+    for r in results:
+        if not r or not r.get("thread_cpu_window_s"):
+            continue
+        for kind, sec in r.get("thread_cpu_s", {}).items():
+            total[kind] = total.get(kind, 0.0) + sec / r["thread_cpu_window_s"]
+    return {k: round(v / n * 1e3, 2) for k, v in sorted(total.items(), key=lambda kv: -kv[1])}
+
+
 @dataclass(frozen=True)
 class AgentSetup:
     """How one agents row runs them (the row lists of the command line multiply into
@@ -252,15 +263,23 @@ def run_agents(
         time.sleep(settle_s)
         snap = observer.snapshot()
         driving0 = sum(1 for r in ids if snap[r]["safety"]["driving"])
+        emulator_logs = sorted(workdir.glob("emulator*.log"))
+        logs_at_reset = c.log_sizes(emulator_logs)
         cpu, reset_ns, end_ns = _measure(group, procs, duration_s, f"{n} agents at {rate:g} Hz")
+        logs_at_end = c.log_sizes(emulator_logs)
         observer.wait(lambda s: all(s[r]["t_ns"] >= end_ns for r in ids), 10.0)
         final = observer.snapshot()
         exited = sum(1 for p in procs if p.popen.poll() is not None)
+        thread_cpu = None
+        if setup.per_process > 1:
+            group.stop(procs)
+            thread_cpu = _thread_cpu_per_agent([c.read_json_stdout(p, 10.0) for p in procs], n)
     finally:
         if observer is not None:
             observer.close()
         group.stop_all()
-    behind = _world_behind(sorted(workdir.glob("emulator*.log")))
+    behind = c.world_behind(emulator_logs)
+    behind_in_window = c.world_behind(emulator_logs, logs_at_reset, logs_at_end)
     group.remove_workdir()
     fresh = [r for r in ids if final[r]["t_ns"] >= max(reset_ns, end_ns - FRESH_S * 1e9)]
     per = [
@@ -297,6 +316,8 @@ def run_agents(
         "driving_at_start": driving0,
         "driving_at_end": sum(1 for x in per if x["driving"]),
         "emulator_behind": behind,
+        "emulator_behind_in_window": behind_in_window,
+        "thread_cpu_ms_per_agent_s": thread_cpu,
         "cpu": cpu,
         "per_process": per,
     }
@@ -390,9 +411,14 @@ def render(rows: list[dict[str, Any]]) -> bool:
             note += (f"  (gc: longest pause {max(worst['max_ms']):.2f} ms; full collections "
                      f"{max(g['count'][2] for g in gcs)} in the worst process's window)")
         if r.get("emulator_behind", {}).get("times"):
-            eb = r["emulator_behind"]
+            eb, ew = r["emulator_behind"], r.get("emulator_behind_in_window", {})
             note += (f"  (emulator's world fell behind {eb['times']} times, "
-                     f"{eb['dropped_s']:.2f} s dropped)")
+                     f"{eb['dropped_s']:.2f} s dropped; in the window {ew.get('times', '?')} "
+                     f"times, {ew.get('dropped_s', 0.0):.2f} s)")
+        if r.get("thread_cpu_ms_per_agent_s"):
+            top = list(r["thread_cpu_ms_per_agent_s"].items())[:8]
+            note += ("  (workers' CPU, ms per agent per s: "
+                     + ", ".join(f"{k} {v:.1f}" for k, v in top) + ")")
         if r.get("exited_early"):
             note += f"  ({r['exited_early']} exited during the window)"
         if r.get("multi_options"):
@@ -449,24 +475,6 @@ def _start_emulators(
         path.write_text(c.fleet_toml(name, n, rate, emulated=block))
         devices.update(c.start_emulator(group, path, lifetime_s, name=f"emulator-{k + 1}"))
     return devices
-
-
-def _world_behind(log_paths: list[Path]) -> dict[str, float]:
-    """How often the emulator's world clock fell more than 0.25 s behind the wall clock
-    and dropped its backlog (sim_hw.world.run_realtime logs each), over the whole run,
-    and the seconds dropped: where it did, the emulated robots were not real-time."""
-    times = 0
-    dropped = 0.0
-    for log_path in log_paths:
-        text = ""
-        with contextlib.suppress(OSError):
-            text = log_path.read_text(errors="replace")
-        for line in text.splitlines():
-            m = re.search(r"world clock ([0-9.]+) s behind", line)
-            if m:
-                times += 1
-                dropped += float(m.group(1))
-    return {"times": times, "dropped_s": round(dropped, 3)}
 
 
 def _threads_fifo(pid: int, priority: int) -> None:

@@ -1,0 +1,308 @@
+"""One thread that serves many emulated devices and steps their world.
+
+A :class:`~sim_hw.pty_device.PtyDevice` serves its pty on a thread of its own by
+default. For a whole fleet that is two threads per robot plus the world's 1 kHz clock,
+and on a small machine their wake-ups, not the protocols, are what the emulator costs:
+every one is a thread switch and a hand-off of the interpreter's lock (measured by
+``tools/bench/bench_emulator.py``; ``docs/scaling.md``). :class:`DeviceLoop` runs the same
+devices' turns from one thread: one ``epoll`` over every device's pty and a wake pipe,
+each device's own timers (:meth:`~sim_hw.pty_device.PtyDevice._next_due_ns`) kept in a
+table, and, if it is given a world, that world's real-time steps
+(:class:`~sim_hw.world.RealtimeSchedule`), taken before any device turn so that every
+device reads a world that is up to date.
+
+A device joins with ``device.serve_on(loop)`` before its ``start()``; its control
+operations (unplug, freeze, stop...) reach the loop through the shared wake pipe, and
+run on the loop's thread, as they would on the device's own. A device whose turn raises
+is logged and let go, as a device thread that crashed would end; the others go on. A
+world step that raises ends the loop, and :meth:`DeviceLoop.stop` re-raises it (as
+:class:`~sim_hw.world.WorldClock` does).
+
+The loop is a stand-in for :class:`~sim_hw.world.WorldClock`: ``start``, ``stop``,
+``running`` and ``ticks`` (world steps taken) mean the same.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import select
+import threading
+import time
+from types import TracebackType
+from typing import Any, Self
+
+from sim_hw.pty_device import PtyDevice
+from sim_hw.world import RealtimeSchedule, World
+
+__all__ = ["DeviceLoop"]
+
+_log = logging.getLogger(__name__)
+
+# With nothing else to do the loop still steps the world, but lets it lag this much
+# behind before waking for it alone: a device turn steps it up to date first anyway, so
+# only observers off the loop (the truth log, the control port) see the lag.
+IDLE_WORLD_LAG_S = 0.004
+# At most this many world steps per loop turn, so a loop far behind still serves its
+# devices in between (50 ms of world at the default 1 kHz).
+MAX_STEPS_PER_TURN = 50
+
+_Device = PtyDevice[Any]
+
+
+class _Slot:
+    """What the loop keeps per device: the fd it registered and when it is next due."""
+
+    __slots__ = ("device", "due_ns", "fd", "generation")
+
+    def __init__(self, device: _Device) -> None:
+        self.device = device
+        self.fd: int | None = None
+        self.generation = -1
+        self.due_ns: int | None = None
+
+
+class DeviceLoop:
+    """Serve devices (and step ``world`` at ``rate_hz`` x ``speed``) from one thread."""
+
+    def __init__(
+        self,
+        world: World | None = None,
+        rate_hz: float = 1000.0,
+        speed: float = 1.0,
+        *,
+        name: str = "sim_hw-devices",
+    ) -> None:
+        self.world = world
+        self.rate_hz, self.speed = rate_hz, speed
+        # Built now so that a bad rate fails here; built again, from now, in start().
+        self._schedule = RealtimeSchedule(rate_hz, speed) if world is not None else None
+        self._name = name
+        self._lock = threading.Lock()
+        self._slots: dict[_Device, _Slot] = {}
+        self._joining: list[_Device] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self._wake_r, self._wake_w = -1, -1
+        self.ticks = 0
+        self.turns = 0
+
+    # ------------------------------------------------------------- lifecycle
+
+    @property
+    def running(self) -> bool:
+        """True while the serving thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> Self:
+        """Start serving the devices added so far (and any added later); runs once."""
+        if self._thread is not None:
+            raise RuntimeError("DeviceLoop already started")
+        self._ensure_pipe()
+        if self._schedule is not None:
+            self._schedule = RealtimeSchedule(self.rate_hz, self.speed)
+        self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float | None = 5.0) -> None:
+        """Stop serving and join the thread; re-raise the world's error, if any.
+
+        Devices still on the loop are not stopped: each one's own ``stop()`` closes it
+        (and, the loop gone, lets go of it from the caller's thread).
+        """
+        self._stop.set()
+        if self._thread is not None:
+            self.wake()
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise TimeoutError(f"device loop did not stop within {timeout} s")
+        for fd in (self._wake_r, self._wake_w):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._wake_r = self._wake_w = -1
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------- devices
+
+    def add(self, device: _Device) -> None:
+        """Serve ``device`` (called by its ``start()``, once its pty exists)."""
+        self._ensure_pipe()
+        with self._lock:
+            self._slots[device] = _Slot(device)
+            self._joining.append(device)
+        self.wake()
+
+    def serves(self, device: _Device) -> bool:
+        """Whether ``device`` is on this loop (added, and not let go)."""
+        with self._lock:
+            return device in self._slots
+
+    def discard(self, device: _Device) -> None:
+        """Let go of ``device`` without the loop's thread: only once that thread is gone."""
+        if self.running:
+            raise RuntimeError("discard() is for a loop that is not running; stop the device")
+        with self._lock:
+            self._slots.pop(device, None)
+
+    def wake(self) -> None:
+        """Make the loop look at its devices' queued operations now."""
+        if self._wake_w >= 0:
+            with contextlib.suppress(BlockingIOError):  # a full pipe wakes it just as well
+                os.write(self._wake_w, b"x")
+
+    # ------------------------------------------------------------- serving
+
+    def _ensure_pipe(self) -> None:
+        with self._lock:
+            if self._wake_r < 0:
+                self._wake_r, self._wake_w = os.pipe()
+                os.set_blocking(self._wake_w, False)
+
+    def _run(self) -> None:
+        ep = select.epoll()
+        try:
+            ep.register(self._wake_r, select.EPOLLIN)
+            self._serve(ep)
+        except BaseException as exc:  # handed to stop(), the thread has no other outlet
+            _log.exception("device loop stopped by an error")
+            self._error = exc
+        finally:
+            ep.close()
+
+    def _serve(self, ep: select.epoll) -> None:
+        by_fd: dict[int, _Slot] = {}
+        active: list[_Slot] = []
+        wake_r = self._wake_r
+        while not self._stop.is_set():
+            timeout = self._timeout(active)
+            events = ep.poll(timeout)
+            self.turns += 1
+            if self._schedule is not None:
+                self._step_world()
+            ready: set[_Slot] = set()
+            for fd, _ in events:
+                if fd == wake_r:
+                    os.read(wake_r, 4096)
+                    ready |= self._run_ops(ep, by_fd, active)
+                    active = [s for s in active if s.device in self._slots]
+                else:
+                    slot = by_fd.get(fd)
+                    if slot is not None:
+                        ready.add(slot)
+            now = time.monotonic_ns()
+            ended: list[_Slot] = []
+            for slot in active:
+                due = slot in ready or (slot.due_ns is not None and slot.due_ns <= now)
+                if due and not self._turn(slot, slot in ready and slot.fd is not None, ep, by_fd):
+                    ended.append(slot)
+            if ended:
+                active = [s for s in active if s not in ended]
+
+    def _timeout(self, active: list[_Slot]) -> float:
+        due = [s.due_ns for s in active if s.due_ns is not None]
+        wait_ns: float | None = min(due) - time.monotonic_ns() if due else None
+        if self._schedule is not None:
+            world_ns = (self._schedule.next_at + IDLE_WORLD_LAG_S - time.monotonic()) * 1e9
+            wait_ns = world_ns if wait_ns is None else min(wait_ns, world_ns)
+        return -1.0 if wait_ns is None else max(0.0, wait_ns / 1e9)
+
+    def _step_world(self) -> None:
+        schedule, world = self._schedule, self.world
+        assert schedule is not None and world is not None
+        now = time.monotonic()
+        schedule.drop_backlog_if_behind(now, world.time_s)
+        for _ in range(MAX_STEPS_PER_TURN):
+            if schedule.next_at > now:
+                break
+            world.step(schedule.dt)
+            schedule.taken()
+            self.ticks += 1
+
+    def _run_ops(
+        self, ep: select.epoll, by_fd: dict[int, _Slot], active: list[_Slot]
+    ) -> set[_Slot]:
+        """New devices join; queued operations run. The slots to give a turn now."""
+        with self._lock:
+            joining, self._joining = self._joining, []
+            slots = dict(self._slots)
+        touched: set[_Slot] = set()
+        for device in joining:
+            slot = slots.get(device)
+            if slot is not None:
+                active.append(slot)
+                self._register(slot, ep, by_fd)
+                touched.add(slot)
+        for slot in slots.values():
+            device = slot.device
+            if not device._ops:
+                continue
+            stops = device._run_ops()
+            if stops:
+                self._let_go(slot, ep, by_fd)
+                for done in stops:
+                    done.set()
+                continue
+            self._register(slot, ep, by_fd)
+            touched.add(slot)
+        return touched
+
+    def _turn(
+        self, slot: _Slot, readable: bool, ep: select.epoll, by_fd: dict[int, _Slot]
+    ) -> bool:
+        device = slot.device
+        try:
+            device._turn(readable)
+            if device.plug_generation != slot.generation:
+                self._register(slot, ep, by_fd)
+            slot.due_ns = device._next_due_ns()
+        except Exception:  # as a device thread that crashed: this device ends, not the loop
+            _log.exception("%s: emulated device stopped by an error", device._log_label())
+            self._let_go(slot, ep, by_fd)
+            return False
+        return True
+
+    def _register(self, slot: _Slot, ep: select.epoll, by_fd: dict[int, _Slot]) -> None:
+        """Follow the device's current master across unplugs and replugs."""
+        device = slot.device
+        if device.plug_generation != slot.generation:
+            self._unregister(slot, ep, by_fd)
+            master = device._master
+            if master is not None:
+                ep.register(master, select.EPOLLIN)
+                by_fd[master] = slot
+                slot.fd = master
+            slot.generation = device.plug_generation
+        slot.due_ns = device._next_due_ns()
+
+    @staticmethod
+    def _unregister(slot: _Slot, ep: select.epoll, by_fd: dict[int, _Slot]) -> None:
+        if slot.fd is not None and by_fd.get(slot.fd) is slot:
+            del by_fd[slot.fd]
+            # Closing the old master took it out of the epoll set already (unregister
+            # then fails, harmlessly); if its number went to another device's new pty,
+            # by_fd names that device and the registration is left to it.
+            with contextlib.suppress(OSError):
+                ep.unregister(slot.fd)
+        slot.fd = None
+
+    def _let_go(self, slot: _Slot, ep: select.epoll, by_fd: dict[int, _Slot]) -> None:
+        self._unregister(slot, ep, by_fd)
+        with self._lock:
+            self._slots.pop(slot.device, None)
