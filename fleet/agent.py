@@ -64,7 +64,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -93,7 +93,7 @@ from fleet.realtime import check_priority, make_thread_normal, make_thread_realt
 from fleet.safety import Fence
 from fleet.survey import SurveyResponder
 
-__all__ = ["WATCHDOG_MS", "Agent", "AgentStats"]
+__all__ = ["WATCHDOG_MS", "Agent", "AgentStats", "run_together"]
 
 log = logging.getLogger(__name__)
 
@@ -420,6 +420,15 @@ class Agent:
         """Open the devices and the bus, run the loop until ``stop`` is set (or for
         ``duration_s``), then stop the robot and close everything. Errors propagate,
         after the e-stop is engaged."""
+        with self._running(stop) as loop:
+            loop.finished = loop.run(stop, duration_s)
+
+    @contextlib.contextmanager
+    def _running(self, stop: threading.Event) -> Iterator[_Loop]:
+        """The devices, bus and helpers open, and the loop made; on exit the robot is
+        stopped (e-stop engaged unless the loop says it ``finished`` its duration) and
+        everything closed. :meth:`run` runs the loop on the caller's thread;
+        :func:`run_together` runs several agents' loops on one."""
         motor: MotorBoard | None = None
         tag: UwbTag | None = None
         poller: UwbPoller | None = None
@@ -479,8 +488,8 @@ class Agent:
             gc_pauses.watch()
             if self.freeze_gc:
                 gc_pauses.freeze()
-            finished = loop.run(stop, duration_s)
-            estop = not finished
+            yield loop
+            estop = not loop.finished
         finally:
             # Every helper told to stop first, so their waits (a ping's timeout, a survey's
             # window) run together, and the wheels and the log do not wait for them.
@@ -647,6 +656,44 @@ class Agent:
         }
 
 
+def run_together(
+    agents: Sequence[Agent], stop: threading.Event, duration_s: float | None = None
+) -> None:
+    """Run several agents' control loops on the calling thread, each in its own slot of
+    the period, until ``stop`` is set (or for ``duration_s``).
+
+    For a host that emulates several robots in one process: its K loops never wait for
+    one another's interpreter lock. Each runs in a slot of its own, ``k / K`` of the
+    period after the first, so that no step moves another's start. Each agent opens as in
+    :meth:`Agent.run`, in order, and closes in the reverse order; an error in one ends
+    them all, each with its e-stop engaged.
+    """
+    if not agents:
+        raise ValueError("run_together needs at least one agent")
+    rates = sorted({a.cfg.fleet.rate_hz for a in agents})
+    if len(rates) != 1:
+        raise FleetError(f"run_together runs agents of one rate_hz, got {rates}")
+    with contextlib.ExitStack() as stack:
+        loops = [stack.enter_context(a._running(stop)) for a in agents]
+        start = time.monotonic()
+        slot = loops[0].a.period_s / len(loops)
+        for k, loop in enumerate(loops):
+            # Each loop in a slot of its own in the period, so that one's step does not
+            # move the next one's start; and their diags (about a millisecond each) in
+            # different periods.
+            loop.begin(start + k * slot, None if duration_s is None else duration_s - k * slot)
+            loop.next_diag += DIAG_PERIOD_S * k / len(loops)
+        while not stop.is_set():
+            loop = min(loops, key=lambda lp: lp.next_t)
+            wait = loop.next_t - time.monotonic()
+            if wait > 0.0 and stop.wait(wait):
+                return
+            if not loop.iterate(time.monotonic()):
+                for done in loops:
+                    done.finished = True
+                return
+
+
 def pose_due(
     last: tuple[float, float, float, float, float] | None,
     now: float,
@@ -709,36 +756,47 @@ class _Loop:
         self.pose_gap_s = 1.0 / POSE_RATE_HZ - 0.25 * agent.period_s
         self.seq = 0
         self.diag_seq = 0
+        self.finished = False  # ran its whole duration (no e-stop at the end)
+        self.begin(time.monotonic(), None)
 
     def run(self, stop: threading.Event, duration_s: float | None) -> bool:
         """Loop until ``stop`` (returns False) or the end of ``duration_s`` (True)."""
-        a = self.a
-        start = time.monotonic()
-        deadline = None if duration_s is None else start + duration_s
-        next_t = start
-        next_diag = start + DIAG_PERIOD_S
-        last_start: float | None = None
+        self.begin(time.monotonic(), duration_s)
         while not stop.is_set():
-            now = time.monotonic()
-            if deadline is not None and now >= deadline:
+            if not self.iterate(time.monotonic()):
                 return True
-            if last_start is not None:
-                with a._lock:
-                    a._periods.add(now - last_start)
-            last_start = now
-            self.step()
-            a.stats.loops += 1
-            if now >= next_diag:
-                next_diag += DIAG_PERIOD_S
-                self.publish_diag(now)
-            # monotonic schedule: a missed deadline is counted and skipped, not caught up
-            next_t += a.period_s
-            now = time.monotonic()
-            if next_t <= now:
-                a.stats.overruns += 1
-                next_t = now
-            stop.wait(next_t - now)
+            stop.wait(self.next_t - time.monotonic())
         return False
+
+    def begin(self, start: float, duration_s: float | None) -> None:
+        """The schedule: the first step at ``start``, then every period."""
+        self.deadline = None if duration_s is None else start + duration_s
+        self.next_t = start
+        self.next_diag = start + DIAG_PERIOD_S
+        self.last_start: float | None = None
+
+    def iterate(self, now: float) -> bool:
+        """The step due at ``now`` and the diag when due, then :attr:`next_t` moved on;
+        False (and nothing done) once the duration is over."""
+        a = self.a
+        if self.deadline is not None and now >= self.deadline:
+            return False
+        if self.last_start is not None:
+            with a._lock:
+                a._periods.add(now - self.last_start)
+        self.last_start = now
+        self.step()
+        a.stats.loops += 1
+        if now >= self.next_diag:
+            self.next_diag += DIAG_PERIOD_S
+            self.publish_diag(now)
+        # monotonic schedule: a missed deadline is counted and skipped, not caught up
+        self.next_t += a.period_s
+        now = time.monotonic()
+        if self.next_t <= now:
+            a.stats.overruns += 1
+            self.next_t = now
+        return True
 
     # -- one step --------------------------------------------------------------------------
 

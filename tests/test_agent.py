@@ -21,9 +21,10 @@ import pytest
 import zenoh
 
 from fleet import gc_pauses
-from fleet.agent import Agent, pose_due
+from fleet.agent import Agent, pose_due, run_together
 from fleet.bus import isolated_config
 from fleet.config import FleetConfig, parse_config
+from fleet.errors import FleetError
 from fleet.launch import free_port
 from fleet.messages import WireError, decode_state
 from sim_hw.emulator import EmulatedRobot, FleetEmulator
@@ -52,9 +53,11 @@ def _config(robots: dict[str, tuple[tuple[float, float], tuple[float, float]]]) 
 class _Fleet:
     def __init__(
         self, cfg: FleetConfig, emu: FleetEmulator, shared: bool = False, at_tick: bool = False,
-        freeze_gc: bool = False,
+        freeze_gc: bool = False, together: bool = False,
     ) -> None:
         self.cfg = cfg
+        # together: every agent's loop on one thread (fleet.agent.run_together), one stop
+        self.together = together
         self.emu = emu
         devices = emu.devices()
         ports = [f"tcp/{LOCALHOST}:{free_port()}" for _ in cfg.robots]
@@ -79,10 +82,23 @@ class _Fleet:
             self.stops[r.id] = threading.Event()
 
     def start(self) -> None:
+        if self.together:
+            stop = threading.Event()
+            self.stops = dict.fromkeys(self.agents, stop)
+            t = threading.Thread(target=self._run_together, args=(stop,), name="agents")
+            self.threads = dict.fromkeys(self.agents, t)
+            t.start()
+            return
         for rid, agent in self.agents.items():
             t = threading.Thread(target=self._run, args=(rid, agent), name=f"agent {rid}")
             self.threads[rid] = t
             t.start()
+
+    def _run_together(self, stop: threading.Event) -> None:
+        try:
+            run_together(list(self.agents.values()), stop)
+        except BaseException as exc:
+            self.errors["together"] = exc
 
     def _run(self, rid: str, agent: Agent) -> None:
         try:
@@ -115,6 +131,7 @@ def _fleet(
     at_tick: bool = False,
     before_start: Callable[[FleetEmulator], None] | None = None,
     freeze_gc: bool = False,
+    together: bool = False,
 ) -> Iterator[_Fleet]:
     threads_before = set(threading.enumerate())
     cfg = _config(robots)
@@ -128,7 +145,7 @@ def _fleet(
     assert device_dir is not None
     fleet: _Fleet | None = None
     try:
-        fleet = _Fleet(cfg, emu, shared, at_tick, freeze_gc)
+        fleet = _Fleet(cfg, emu, shared, at_tick, freeze_gc, together)
         if before_start is not None:
             before_start(emu)
         fleet.start()
@@ -227,6 +244,42 @@ def test_agents_sharing_one_session_drive_on_each_others_states(at_tick: bool) -
             assert a.neighbour_states() > 10
             assert a.stats.poses > 0 and not a.stats.stopped
         assert np.max(np.abs(fleet.emu.world.wheel_setpoints(1))) > 0.1
+
+
+@pytest.mark.timeout(60)
+def test_agents_run_together_on_one_thread_each_in_its_slot() -> None:
+    """run_together: three agents' loops on one thread (an emulating host's), each in
+    its own third of the period; all drive on each other's States at the full rate, and
+    stop with the others."""
+    with _fleet(TRIANGLE, shared=True, together=True) as fleet:
+        threads = {t.name for t in threading.enumerate()}
+        assert "agents" in threads and not any(n.startswith("agent ") for n in threads)
+        assert _wait(lambda: all(not a.stats.stopped for a in fleet.agents.values()), 10.0)
+        for a in fleet.agents.values():
+            a.reset_timing()
+        time.sleep(1.5)
+        loops = {rid: a.stats.loops for rid, a in fleet.agents.items()}
+        for a in fleet.agents.values():
+            assert a.neighbour_states() > 10 and not a.stats.stopped
+            periods = a._periods.values()
+            assert abs(float(np.median(periods)) - a.period_s) < 0.002, periods
+        assert max(loops.values()) - min(loops.values()) <= 1, loops
+    for a in fleet.agents.values():
+        assert a.stats.stopped
+
+
+def test_run_together_refuses_agents_of_different_rates() -> None:
+    fast = _config(TRIANGLE).model_copy(
+        update={"fleet": _config(TRIANGLE).fleet.model_copy(update={"rate_hz": 100.0})}
+    )
+    agents = [
+        Agent(cfg, "r1", motor_url="/dev/null", uwb_url="/dev/null", zenoh=zenoh.Config())
+        for cfg in (_config(TRIANGLE), fast)
+    ]
+    with pytest.raises(FleetError, match="one rate_hz"):
+        run_together(agents, threading.Event())
+    with pytest.raises(ValueError, match="at least one"):
+        run_together([], threading.Event())
 
 
 @pytest.mark.timeout(60)
@@ -399,6 +452,34 @@ def test_an_unhandled_error_engages_the_estop(monkeypatch: pytest.MonkeyPatch) -
         monkeypatch.undo()
         fleet.errors.clear()
         fleet.stop("r1")
+
+
+@pytest.mark.timeout(60)
+def test_an_error_in_one_agent_run_together_e_stops_them_all(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """run_together: r1's controller raises; the error reaches the caller and every
+    robot of the thread, not only r1, has its e-stop engaged."""
+    from fleet.control_step import ControlCore
+
+    robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
+    with _fleet(robots, shared=True, together=True) as fleet:
+        assert _wait(lambda: all(not a.stats.stopped for a in fleet.agents.values()), 15.0)
+        original = ControlCore.tick
+
+        def broken(self: ControlCore, inp: object) -> object:
+            if self.robot_id == "r1":
+                raise RuntimeError("controller bug")
+            return original(self, inp)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(ControlCore, "tick", broken)
+        assert _wait(lambda: "together" in fleet.errors, 5.0)
+        assert isinstance(fleet.errors["together"], RuntimeError)
+        for rid in robots:
+            assert _wait(lambda rid=rid: fleet.emu.boards[rid].estopped, 2.0), rid
+            assert fleet.agents[rid].stats.estop_engaged
+        monkeypatch.undo()
+        fleet.errors.clear()
 
 
 AGENT_CONFIG = """

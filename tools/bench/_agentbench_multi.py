@@ -18,6 +18,8 @@ process, Zenoh's and the serial readers' included, ``SCHED_FIFO`` at P (the loop
 ``--rt-priority``, above it), so that no thread holding the GIL is preempted by the
 emulator or another process's normal threads. ``--states-at-tick``: the agents take
 their neighbours' States from a ring at each tick (``Agent(states_at_tick=True)``).
+``--one-thread``: the K loops on one thread, one after another each period
+(:func:`fleet.agent.run_together`).
 
 SIGUSR1 clears every agent's timing records (``Agent.reset_timing``) from a helper
 thread; SIGINT/SIGTERM stop them all. At exit one JSON line on stdout:
@@ -38,7 +40,7 @@ import _thread_cpu
 import zenoh
 from _worker_signals import worker_signals
 
-from fleet.agent import Agent
+from fleet.agent import Agent, run_together
 from fleet.bus import isolated_config
 from fleet.config import load_config
 
@@ -54,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads-rt", type=int, default=0, help="every thread SCHED_FIFO at P")
     p.add_argument("--states-at-tick", action="store_true", help="Agent(states_at_tick=True)")
     p.add_argument("--no-gc-freeze", action="store_true", help="Agent(freeze_gc=False)")
+    p.add_argument("--one-thread", action="store_true",
+                   help="all the loops on one thread (fleet.agent.run_together)")
     args = p.parse_args(argv)
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
@@ -89,9 +93,20 @@ def main(argv: list[str] | None = None) -> int:
             errors[agent.robot_id] = f"{type(exc).__name__}: {exc}"
             print(f"{agent.robot_id}: agent.run failed: {exc}", file=sys.stderr, flush=True)
 
+    def run_all() -> None:
+        try:
+            run_together(agents, stop, duration_s=args.duration)
+        except Exception as exc:  # reported in the JSON line
+            errors["all"] = f"{type(exc).__name__}: {exc}"
+            print(f"run_together failed: {exc}", file=sys.stderr, flush=True)
+
     t0 = time.monotonic()
-    threads = [threading.Thread(target=run, args=(a,), name=f"agent {a.robot_id}")
-               for a in agents]
+    threads = (
+        [threading.Thread(target=run_all, name="agents")]
+        if args.one_thread
+        else [threading.Thread(target=run, args=(a,), name=f"agent {a.robot_id}")
+              for a in agents]
+    )
     for t in threads:
         t.start()
     # The window's thread CPU is taken at the stop signal, while every thread still runs.

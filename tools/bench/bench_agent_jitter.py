@@ -56,6 +56,7 @@ import itertools
 import json
 import os
 import platform
+import re
 import signal
 import statistics
 import sys
@@ -203,6 +204,7 @@ class AgentSetup:
 
     per_process: int = 1
     shared: bool = False
+    one_thread: bool = False
     rt_priority: int = 0
     gc_freeze: bool = True
     emulator_rt: int = 0
@@ -215,6 +217,7 @@ class AgentSetup:
         return (
             ("agents" if k == 1 else f"agents/{k}")
             + ("s" if self.shared and k > 1 else "")
+            + ("t" if self.one_thread and k > 1 else "")
             + (f" rt{self.rt_priority}" if self.rt_priority else "")
             + ("" if self.gc_freeze else " no-gc-freeze")
             + (f" emu-rt{self.emulator_rt}" if self.emulator_rt else "")
@@ -254,7 +257,8 @@ def run_agents(
             k = setup.per_process
             procs, ports = _spawn_groups(group, cfg_path, ids, devices, k, lifetime,
                                          60.0 + 10.0 * k, setup.rt_priority, setup.shared,
-                                         (*multi_extra, *freeze))
+                                         (*multi_extra, *freeze,
+                                          *(("--one-thread",) if setup.one_thread else ())))
         c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
@@ -304,6 +308,7 @@ def run_agents(
         "emulator_shards": setup.emulator_shards,
         "gc_freeze": setup.gc_freeze,
         "shared_session": setup.shared and setup.per_process > 1,
+        "one_thread": setup.one_thread and setup.per_process > 1,
         "multi_options": list(multi_extra) if setup.per_process > 1 else [],
         "rt_priority": setup.rt_priority,
         "robots": n,
@@ -495,12 +500,15 @@ def _multi_options(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _groupings(text: str) -> list[tuple[int, bool]]:
-    """``1,4,8s`` -> [(1, False), (4, False), (8, True)] (``s``: one shared session)."""
+def _groupings(text: str) -> list[tuple[int, bool, bool]]:
+    """``1,4,8s,4st`` -> [(1, F, F), (4, F, F), (8, T, F), (4, T, T)]: agents per process,
+    ``s`` one shared session, ``t`` all the process's loops on one thread."""
     out = []
     for part in text.split(","):
-        shared = part.strip().endswith("s")
-        out.append((_ints(part.strip().rstrip("s"))[0], shared))
+        m = re.fullmatch(r"\s*(\d+)([st]*)\s*", part)
+        if m is None:
+            raise argparse.ArgumentTypeError(f"{part!r}: give K, Ks, Kt or Kst (K agents)")
+        out.append((int(m.group(1)), "s" in m.group(2), "t" in m.group(2)))
     return out
 
 
@@ -547,10 +555,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--no-agents", action="store_true", help="only the bare baseline rows")
     p.add_argument(
-        "--per-process", type=_groupings, default=[(1, False)], metavar="K[s],...",
+        "--per-process", type=_groupings, default=[(1, False, False)], metavar="K[s][t],...",
         help="agents per worker process (comma list; 1: one process per agent, as the "
         "demo runs them; K > 1: tools/bench/_agentbench_multi.py, K agents on threads, "
-        "each with its own Zenoh session; Ks: the K sharing one session)",
+        "each with its own Zenoh session; Ks: the K sharing one session; Kt: the K loops "
+        "on one thread, one after another each period, fleet.agent.run_together)",
     )
     _row_list(p, "--rt-priority", _ints, 0, "P,...",
               "the agents' loop threads' SCHED_FIFO priority (fleet agent --rt-priority; "
@@ -597,8 +606,8 @@ def main(argv: list[str] | None = None) -> int:
                     "none": [],
                 }[args.baseline]
                 setups = [] if args.no_agents else [
-                    AgentSetup(k, sh, rt, fz, erp, es)
-                    for (k, sh), rt, fz, erp, es in itertools.product(
+                    AgentSetup(k, sh, ot, rt, fz, erp, es)
+                    for (k, sh, ot), rt, fz, erp, es in itertools.product(
                         args.per_process, args.rt_priority, args.gc_freeze, args.emulator_rt,
                         args.emulator_shards)
                 ]
