@@ -423,25 +423,30 @@ def test_lost_motor_board_or_uwb_tag_holds_the_robot_until_it_returns() -> None:
         assert reasons.get("motor_lost", 0) + reasons.get("motor_stale", 0) >= 1
 
 
+def _break_controller(monkeypatch: pytest.MonkeyPatch, robot_id: str) -> None:
+    """From now on, ``robot_id``'s controller raises (a bug in the loop)."""
+    from fleet.control_step import ControlCore
+
+    original = ControlCore.tick
+
+    def broken(self: ControlCore, inp: object) -> object:
+        if self.robot_id == robot_id:
+            raise RuntimeError("controller bug")
+        return original(self, inp)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ControlCore, "tick", broken)
+
+
 @pytest.mark.timeout(60)
 def test_an_unhandled_error_engages_the_estop(monkeypatch: pytest.MonkeyPatch) -> None:
     """A bug in the loop (here: r1's controller raises) ends the run with the board's
     e-stop engaged, and the error reaches the caller; r2 holds on r1's going."""
-    from fleet.control_step import ControlCore
-
     robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
     with _fleet(robots) as fleet:
         r1, r2 = fleet.agents["r1"], fleet.agents["r2"]
         assert _wait(lambda: not r1.stats.stopped, 15.0)
         assert not fleet.emu.boards["r1"].estopped
-        original = ControlCore.tick
-
-        def broken(self: ControlCore, inp: object) -> object:
-            if self.robot_id == "r1":
-                raise RuntimeError("controller bug")
-            return original(self, inp)  # type: ignore[arg-type]
-
-        monkeypatch.setattr(ControlCore, "tick", broken)
+        _break_controller(monkeypatch, "r1")
         assert _wait(lambda: "r1" in fleet.errors, 5.0)
         assert _wait(lambda: fleet.emu.boards["r1"].estopped, 2.0)
         assert r1.stats.estop_engaged
@@ -460,19 +465,10 @@ def test_an_error_in_one_agent_run_together_e_stops_them_all(
 ) -> None:
     """run_together: r1's controller raises; the error reaches the caller and every
     robot of the thread, not only r1, has its e-stop engaged."""
-    from fleet.control_step import ControlCore
-
     robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
     with _fleet(robots, shared=True, together=True) as fleet:
         assert _wait(lambda: all(not a.stats.stopped for a in fleet.agents.values()), 15.0)
-        original = ControlCore.tick
-
-        def broken(self: ControlCore, inp: object) -> object:
-            if self.robot_id == "r1":
-                raise RuntimeError("controller bug")
-            return original(self, inp)  # type: ignore[arg-type]
-
-        monkeypatch.setattr(ControlCore, "tick", broken)
+        _break_controller(monkeypatch, "r1")
         assert _wait(lambda: "together" in fleet.errors, 5.0)
         assert isinstance(fleet.errors["together"], RuntimeError)
         for rid in robots:

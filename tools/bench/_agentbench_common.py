@@ -335,13 +335,15 @@ def make_workdir(prefix: str) -> Path:
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
-def machine_jiffies() -> tuple[int, int]:
-    """(busy, total) jiffies over all CPUs from ``/proc/stat``."""
+def machine_jiffies() -> tuple[int, int, int]:
+    """(busy, total, steal) jiffies over all CPUs from ``/proc/stat``; steal is the time
+    the hypervisor ran someone else on our virtual CPUs."""
     with open("/proc/stat") as fh:
         vals = [int(v) for v in fh.readline().split()[1:]]
     idle = vals[3] + (vals[4] if len(vals) > 4 else 0)  # idle + iowait
     total = sum(vals[:8])  # guest time is already inside user
-    return total - idle, total
+    steal = vals[7] if len(vals) > 7 else 0
+    return total - idle, total, steal
 
 
 def proc_cpu_s(pid: int) -> float:
@@ -373,11 +375,14 @@ class CpuMark:
     busy: int
     total: int
     per_proc: dict[str, float]
+    steal: int = 0
 
 
 def cpu_mark(procs: Sequence[Proc]) -> CpuMark:
-    busy, total = machine_jiffies()
-    return CpuMark(time.monotonic(), busy, total, {p.name: proc_cpu_s(p.popen.pid) for p in procs})
+    busy, total, steal = machine_jiffies()
+    return CpuMark(
+        time.monotonic(), busy, total, {p.name: proc_cpu_s(p.popen.pid) for p in procs}, steal
+    )
 
 
 def cpu_between(a: CpuMark, b: CpuMark) -> dict[str, Any]:
@@ -385,8 +390,10 @@ def cpu_between(a: CpuMark, b: CpuMark) -> dict[str, Any]:
     wall = b.t - a.t
     ncpu = os.cpu_count() or 1
     machine = (b.busy - a.busy) / max(1, b.total - a.total) * ncpu
+    steal = (b.steal - a.steal) / max(1, b.total - a.total) * ncpu
     per = {k: (b.per_proc.get(k, 0.0) - v) / wall for k, v in a.per_proc.items()}
-    return {"wall_s": wall, "machine_cores": machine, "ncpu": ncpu, "per_proc_cores": per}
+    return {"wall_s": wall, "machine_cores": machine, "steal_cores": steal, "ncpu": ncpu,
+            "per_proc_cores": per}
 
 
 # -- diag observer ---------------------------------------------------------------------------

@@ -420,6 +420,9 @@ def render(rows: list[dict[str, Any]]) -> bool:
             note += (f"  (emulator's world fell behind {eb['times']} times, "
                      f"{eb['dropped_s']:.2f} s dropped; in the window {ew.get('times', '?')} "
                      f"times, {ew.get('dropped_s', 0.0):.2f} s)")
+        steal = r.get("cpu", {}).get("steal_cores", 0.0)
+        if steal >= 0.005:
+            note += f"  (hypervisor steal {steal:.3f} cores)"
         if r.get("thread_cpu_ms_per_agent_s"):
             top = list(r["thread_cpu_ms_per_agent_s"].items())[:8]
             note += ("  (workers' CPU, ms per agent per s: "
