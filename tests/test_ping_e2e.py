@@ -159,10 +159,15 @@ def test_strict_arming_stops_the_fleet_when_the_margin_is_lost_while_moving(
     """A 4-ring at 50 ms (margin x5) starts and moves; then every link is slowed to 400 ms
     through the netem control socket (x1.56 over the exact margin). Within a few seconds
     (1 s of diag, the 10 s worst-of window rising at once, a verdict at most every 5 s)
-    every robot holds on ``margin:lost`` and stays still to the end."""
+    every robot holds on ``margin:lost`` and stays still to the end. The stale limit is
+    1 s here, not 0.5: at 400 ms a State is already 0.42 s old when used, and a hiccup of
+    80 ms on the way would hold a robot on ``neighbour_stale`` (checked before the margin)
+    instead, as happened once in CI."""
     from sim_hw.netem_control import control, parse_address
 
-    cfg = parse_config(_ring4("lose-margin", 0.05, 'arming = "strict"'), "ring4-lose")
+    cfg = parse_config(
+        _ring4("lose-margin", 0.05, 'arming = "strict"\nneighbour_stale_s = 1.0'), "ring4-lose"
+    )
     slowed: list[float] = []
 
     def on_ready(fleet: LocalFleet) -> None:
