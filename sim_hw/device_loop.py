@@ -87,7 +87,6 @@ class DeviceLoop:
         self._error: BaseException | None = None
         self._wake_r, self._wake_w = -1, -1
         self.ticks = 0
-        self.turns = 0
 
     # ------------------------------------------------------------- lifecycle
 
@@ -193,7 +192,6 @@ class DeviceLoop:
         while not self._stop.is_set():
             timeout = self._timeout(active)
             events = ep.poll(timeout)
-            self.turns += 1
             if self._schedule is not None:
                 self._step_world()
             ready: set[_Slot] = set()
