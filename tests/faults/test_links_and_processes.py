@@ -72,6 +72,12 @@ def _loss_and_jitter(run: FaultRun) -> Step:
     monitor = run.start_monitor()
     try:
         time.sleep(3.0)  # two diags per robot: the verdict on the healthy links
+        # The cut link restored just before may still show its backlog's ages for a diag
+        # or two (one CI run: x1.5 over the margin 3 s in), as would a stall of the
+        # machine: the healthy verdict is waited for, bounded, and the wait reported.
+        waited = time.monotonic()
+        wait_for(lambda: monitor.snapshot()["verdict"]["stable"] is True, 10.0, poll_s=0.25)
+        waited = time.monotonic() - waited
         before = monitor.snapshot()["verdict"]
         step = run.step("loss_jitter")
         impaired = {"loss": 0.2, "jitter_ms": 50.0}
@@ -99,7 +105,8 @@ def _loss_and_jitter(run: FaultRun) -> Step:
                         and tau < LOSSY_DELAY_MS + 40.0)
 
         back = wait_for(healed, 10.0, poll_s=0.25)
-        step.data |= {"monitor_before": before, "monitor": samples,
+        step.data |= {"monitor_before": before, "monitor_before_wait_s": waited,
+                      "monitor": samples,
                       "monitor_after": monitor.snapshot()["verdict"],
                       "monitor_back_s": wall() - step.cleared if back else None}
     finally:
@@ -290,6 +297,7 @@ def test_a_cut_past_the_session_lease_reconnects_and_drives_again(
 def test_loss_and_jitter_on_one_link_is_seen_by_the_monitor(links_run: dict[str, Any]) -> None:
     step = _step(links_run, "loss_jitter")
     before, samples = step.data["monitor_before"], step.data["monitor"]
+    print(f"loss+jitter: healthy verdict after {step.data['monitor_before_wait_s']:.1f} s more")
     assert before["stable"] is True, before
     taus = [s["tau_r3_r4_ms"] for s in samples if s["tau_r3_r4_ms"] is not None]
     assert taus and max(taus) > LOSSY_DELAY_MS + 150.0, samples  # a 200 ms stall shows
