@@ -365,7 +365,9 @@ def test_clock_advances_monotonically_and_stops() -> None:
             assert world.wait_for_time(0.05 * k, timeout=10.0)
             seen.append(world.time_s)
         world.set_body_velocity(0, 0.3, 0.0, 0.0)  # from another thread while it runs
-        assert world.wait_for_time(seen[-1] + 0.5, timeout=10.0)
+        # Half a second of world time from the command, not from the last wait: at 50x a
+        # 10 ms delay of this thread (one CI run) is 0.5 s of world time gone already.
+        assert world.wait_for_time(world.time_s + 0.5, timeout=10.0)
     assert not clock.running
     assert clock._thread is not None and not clock._thread.is_alive()
     assert seen == sorted(seen)
