@@ -87,7 +87,8 @@ def test_one_thread_serves_every_board_and_tag_and_steps_the_world(served: Serve
         assert served.world.pose(1)[0] >= STARTS[1][0] + 0.05  # the commanded robot moved
         assert served.world.pose(0)[:2] == pytest.approx(STARTS[0])  # the others did not
         assert served.world.time_s > t0
-        assert served.loop.ticks == round(served.world.time_s * 1000.0)
+        # the loop steps on while this reads: a step or two between the two reads
+        assert abs(served.loop.ticks - served.world.time_s * 1000.0) <= 2
         encoders = [m.encoder for m in motors]
         assert all(e is not None for e in encoders)  # reports from every board
     finally:
