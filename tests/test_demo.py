@@ -218,7 +218,10 @@ def test_delays_above_the_margin_do_not_converge_and_stay_inside(tmp_path: Path)
     from fleet.analysis import analyze, configured_delays_stable
 
     starts = {"s1": "2.7, 3.4", "s2": "1.3, 3.3", "s3": "1.3, 1.9", "s4": "2.7, 2.0"}
-    room = "room = [[1.0, 1.6], [3.0, 3.7]]"
+    # A 1 s stale limit: at 0.40 s a State is 0.42 s old when used, and with the default
+    # 0.5 s any hiccup of 80 ms holds a robot (one CI run: the fleet never swung out to
+    # the fence in 20 s); the test is about the margin and the fence, not staleness.
+    room = "room = [[1.0, 1.6], [3.0, 3.7]]\nneighbour_stale_s = 1.0"
     cfg = parse_config(_ring4("too-slow", 0.40, room, starts), "ring4-slow")
     assert configured_delays_stable(analyze(cfg)) is False
     summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=20.0, console=_quiet())
