@@ -66,7 +66,6 @@ UWB_HZ = 10.0
 @dataclass
 class Board:
     fd: int
-    phase_ns: int
     reader: FrameReader = field(default_factory=FrameReader)
     seq: int = 0
     next_ns: int = 0
@@ -114,8 +113,7 @@ def drive(
     ep = select.epoll()
     try:
         for k, rid in enumerate(robots):
-            board = Board(_open_raw(devices[rid]["motor"]), phase_ns=k * period_ns // n)
-            board.next_ns = now + board.phase_ns
+            board = Board(_open_raw(devices[rid]["motor"]), next_ns=now + k * period_ns // n)
             boards[board.fd] = board
             _send(board, Configure(WATCHDOG_MS, round(rate_hz)))
             tag = Tag(_open_raw(devices[rid]["uwb"]), next_ns=now + k * uwb_ns // n)
@@ -177,17 +175,13 @@ def drive(
         for fd in [*boards, *tags]:
             with contextlib.suppress(OSError):
                 os.close(fd)
-    late = np.concatenate([np.asarray(b.lateness_ns, dtype=np.float64) for b in boards.values()])
-    answers = np.concatenate([np.asarray(t.answers_ns, dtype=np.float64) for t in tags.values()])
+    late_ns = np.concatenate([np.asarray(b.lateness_ns, dtype=np.float64) for b in boards.values()])
+    answers_ns = np.concatenate([np.asarray(t.answers_ns, dtype=np.float64) for t in tags.values()])
     expected = int(n * window_s * rate_hz)
     received = sum(b.reports for b in boards.values())
     return {
-        "late_ms": {
-            k: (v / 1e6 if v is not None else None) for k, v in c.percentiles(late).items()
-        },
-        "uwb_answer_ms": {
-            k: (v / 1e6 if v is not None else None) for k, v in c.percentiles(answers).items()
-        },
+        "late_ms": c.percentiles(late_ns / 1e6),
+        "uwb_answer_ms": c.percentiles(answers_ns / 1e6),
         "reports_expected": expected,
         "reports_missing": max(0, expected - received),
     }
