@@ -177,6 +177,9 @@ def exact_tau_max(
 # ---------------------------------------------------------------------- several delays
 
 
+_EXP_LIMIT = 700.0  # exp(x) overflows a double from x ~ 709.8
+
+
 @dataclass(frozen=True)
 class CharSystem:
     """``T(s) = s^2 I + (k1 + k2 s)(G0 + sum_d G_d e^{-s tau_d})`` of size m."""
@@ -225,7 +228,13 @@ class CharSystem:
     def newton(self, s0: complex, max_iter: int = 60) -> tuple[complex, bool]:
         """Newton on det T: ``s -= 1 / tr(T^{-1} T')``. Returns (root, converged)."""
         s = complex(s0)
+        tau_max = max(self.taus, default=0.0)
         for _ in range(max_iter):
+            # Far in the left half-plane exp(-s tau) overflows (a spurious generator
+            # eigenvalue is a start there): such a point is no root that decides
+            # stability, so give it up rather than compute with inf.
+            if -s.real * tau_max > _EXP_LIMIT:
+                return s, False
             t = self.matrix(s)
             try:
                 x = np.linalg.solve(t, self.derivative(s))

@@ -214,3 +214,17 @@ def test_uniform_delay_never_restabilises_past_the_margin() -> None:
         for factor in (1.05, 1.5, 2.0, 3.0, 5.0):
             topo = Topology.from_matrices(adjacency, factor * tau)
             assert char_system(topo, k1, k2, zeta).rightmost().real > 0
+
+
+def test_newton_gives_up_far_left_without_overflow() -> None:
+    """A start far in the left half-plane (a spurious generator eigenvalue) made
+    exp(-s tau) overflow, with a RuntimeWarning in one CI run; it is given up instead,
+    and a start near the rightmost root still converges to it."""
+    a = ring(4, directed=False)
+    cs = char_system(Topology.from_matrices(a, np.where(a > 0, 0.5, 0.0)), 1.0, 1.4, 1.0)
+    with np.errstate(over="raise", invalid="raise"):
+        s, converged = cs.newton(complex(-3000.0, 50.0))
+        assert not converged and s.real < -1000
+        right = cs.rightmost().value
+        root, ok = cs.newton(right + complex(1e-3, 1e-3))
+    assert ok and abs(root - right) < 1e-8
