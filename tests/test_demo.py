@@ -199,6 +199,11 @@ def test_demo_agrees_with_fleet_sim(tmp_path: Path) -> None:
     cfg = parse_config(_ring4("model-check", 0.05, "max_speed = 1.0\nmax_accel = 4.0"), "ring4")
     summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=12.0, console=_quiet())
     print(f"model RMS {summary['model_rms_m']} m, final error {summary['formation_error_m']} m")
+    # What would explain a miss (one CI run: 7.3 cm): a robot held by its safety layer
+    # (the model never holds), a link's age far from the others, a late loop.
+    for rid, robot in summary["per_robot"].items():
+        print(rid, {k: robot[k] for k in ("safety_stops", "hold_reasons", "jitter_ms")})
+    print("link ages (ms):", {f"{lk['from']}->{lk['to']}": lk["age_ms"] for lk in summary["links"]})
     assert summary["converged"] is True
     assert summary["model_diverged"] is False
     assert summary["model_rms_m"] is not None
