@@ -694,6 +694,24 @@ def run_together(
                 return
 
 
+def next_deadline(due: float, now: float, period_s: float) -> tuple[float, bool]:
+    """The deadline after ``due`` on its own grid (``due`` plus whole periods) that is
+    still ahead of ``now``, and whether one was missed: a missed deadline is skipped, not
+    caught up, and the loop keeps its phase.
+
+    Why the phase: restarting the grid at ``now`` after a miss (as the loop did) puts
+    every loop that one stall of the machine held up on the moment it ended, so the loops
+    of a host (and ``run_together``'s slots) tick together from then on, and each step
+    waits for the others': 32 emulated agents on a 2-core VM met p99 < 1 ms in 7 of 7
+    windows keeping the grid (stalls of 53 and 92 ms among them), 4 of 7 restarting it
+    (docs/scaling.md)."""
+    nxt = due + period_s
+    if nxt > now:
+        return nxt, False
+    nxt += (math.floor((now - nxt) / period_s) + 1) * period_s
+    return (nxt if nxt > now else nxt + period_s), True
+
+
 def pose_due(
     last: tuple[float, float, float, float, float] | None,
     now: float,
@@ -790,12 +808,9 @@ class _Loop:
         if now >= self.next_diag:
             self.next_diag += DIAG_PERIOD_S
             self.publish_diag(now)
-        # monotonic schedule: a missed deadline is counted and skipped, not caught up
-        self.next_t += a.period_s
-        now = time.monotonic()
-        if self.next_t <= now:
+        self.next_t, late = next_deadline(self.next_t, time.monotonic(), a.period_s)
+        if late:
             a.stats.overruns += 1
-            self.next_t = now
         return True
 
     # -- one step --------------------------------------------------------------------------

@@ -21,7 +21,7 @@ import pytest
 import zenoh
 
 from fleet import gc_pauses
-from fleet.agent import Agent, pose_due, run_together
+from fleet.agent import Agent, _Loop, next_deadline, pose_due, run_together
 from fleet.bus import isolated_config
 from fleet.config import FleetConfig, parse_config
 from fleet.errors import FleetError
@@ -266,6 +266,77 @@ def test_agents_run_together_on_one_thread_each_in_its_slot() -> None:
         assert max(loops.values()) - min(loops.values()) <= 1, loops
     for a in fleet.agents.values():
         assert a.stats.stopped
+
+
+def _lag_behind(starts: list[float], leader: list[float], period: float) -> float:
+    """Median of how long after the leader's last step start each of ``starts`` came."""
+    lead = np.asarray(leader)
+    lags = []
+    for t in starts:
+        k = int(np.searchsorted(lead, t)) - 1
+        if k >= 0:
+            lags.append((t - lead[k]) % period)
+    return float(np.median(lags))
+
+
+@pytest.mark.timeout(60)
+def test_run_together_keeps_each_loops_slot_after_a_stall(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """One 70 ms stall of the shared thread (r1's controller sleeps once, as a stall of
+    the machine holds every loop): each loop skips what it missed on its own grid, so
+    r2 and r3 still step a third and two thirds of the period after r1, as before. (The
+    loops restarted their grids where the stall ended: all three then stepped within a
+    millisecond of one another, for good.)"""
+    from fleet.control_step import ControlCore
+
+    starts: dict[str, list[float]] = {rid: [] for rid in TRIANGLE}
+    step = _Loop.step
+
+    def recording(self: _Loop) -> None:
+        starts[self.a.robot_id].append(time.monotonic())
+        step(self)
+
+    stall = threading.Event()
+    tick = ControlCore.tick
+
+    def stalling(self: ControlCore, inp: object) -> object:
+        if self.robot_id == "r1" and stall.is_set():
+            stall.clear()
+            time.sleep(0.07)
+        return tick(self, inp)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(_Loop, "step", recording)
+    monkeypatch.setattr(ControlCore, "tick", stalling)
+    with _fleet(TRIANGLE, shared=True, together=True) as fleet:
+        assert _wait(lambda: all(not a.stats.stopped for a in fleet.agents.values()), 10.0)
+        period = fleet.agents["r1"].period_s
+        time.sleep(0.5)
+        t_stall = time.monotonic()
+        before = {rid: [t for t in ts if t_stall - 0.4 < t < t_stall] for rid, ts in starts.items()}
+        stall.set()
+        time.sleep(0.6)
+        after = {rid: [t for t in ts if t_stall + 0.2 < t] for rid, ts in starts.items()}
+        overruns = {rid: a.stats.overruns for rid, a in fleet.agents.items()}
+    assert not stall.is_set() and all(n >= 1 for n in overruns.values()), overruns
+    for rid, slot in (("r2", 1), ("r3", 2)):
+        lag_before = _lag_behind(before[rid], before["r1"], period)
+        lag_after = _lag_behind(after[rid], starts["r1"], period)
+        print(f"{rid}: {lag_before * 1e3:.2f} ms after r1 before, {lag_after * 1e3:.2f} after")
+        assert abs(lag_before - slot * period / 3) < 0.002
+        assert abs(lag_after - slot * period / 3) < 0.002
+
+
+def test_a_missed_deadline_is_skipped_on_the_loops_own_grid() -> None:
+    assert next_deadline(1.000, 1.005, 0.02) == (pytest.approx(1.020), False)
+    # 84 ms late: four deadlines missed, the next one is on the grid, still ahead
+    nxt, late = next_deadline(1.000, 1.084, 0.02)
+    assert late and nxt == pytest.approx(1.100)
+    # exactly on a grid point is not ahead of it
+    nxt, late = next_deadline(1.000, 1.040, 0.02)
+    assert late and nxt == pytest.approx(1.060) and nxt > 1.040
+    nxt, late = next_deadline(5.000, 5.0199, 0.02)
+    assert not late and nxt == pytest.approx(5.020)
 
 
 def test_run_together_refuses_agents_of_different_rates() -> None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import struct
 import sys
 import time
@@ -99,9 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         loops += 1
         next_t += period
         now = time.monotonic()
-        if next_t <= now:
+        if next_t <= now:  # skipped on the loop's own grid, as fleet.agent.next_deadline
             overruns += 1
-            next_t = now
+            next_t += (math.floor((now - next_t) / period) + 1) * period
         stop.wait(next_t - now)
     for sub in subs:
         with contextlib.suppress(Exception):
