@@ -21,7 +21,13 @@ additions for the benchmarks:
   records receive time minus stamp: raw Zenoh's one-way latency between the same two
   processes.
 
-At exit it prints one JSON line on stdout: the agent's stats and the raw samples (ms).
+* ``--tap``: the agent's State callback is wrapped to record, before anything of the
+  agent's runs, this host's wall clock minus the State's ``t_ns``, per sender: the
+  agent's latency on the one clock both processes share, without the clock-sync
+  estimate the agent's own figure goes through (on one host the true offset is 0).
+
+At exit it prints one JSON line on stdout: the agent's stats, the raw samples and the
+tap's (ms).
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from _worker_signals import worker_signals
 
 from fleet.agent import Agent
 from fleet.config import load_config
+from fleet.messages import State
 
 RAW_PREFIX = "agentbench/raw"
 RAW_PAYLOAD_BYTES = 76  # len(encode_state(...)) of a typical State
@@ -110,6 +117,32 @@ def _reset_agent(agent: Agent) -> None:
     agent.reset_timing()
 
 
+class StateTap:
+    """Wraps ``agent._on_state`` (before the agent subscribes: it subscribes the bound
+    attribute when it opens) to record the same-clock latency of every State."""
+
+    def __init__(self, agent: Agent) -> None:
+        self._lock = threading.Lock()
+        self.samples: dict[str, list[float]] = {}
+        inner = agent._on_state
+
+        def tapped(state: State) -> None:
+            rx = time.time_ns()
+            with self._lock:
+                self.samples.setdefault(state.id, []).append((rx - state.t_ns) / 1e6)
+            inner(state)
+
+        agent._on_state = tapped  # type: ignore[method-assign]
+
+    def reset(self) -> None:
+        with self._lock:
+            self.samples = {}
+
+    def report(self) -> dict[str, list[float]]:
+        with self._lock:
+            return {k: [round(v, 5) for v in vs] for k, vs in self.samples.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--config", required=True)
@@ -124,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, help="safety net: stop after this many s")
     p.add_argument("--rt-priority", type=int, default=0, help="as fleet agent's")
     p.add_argument("--no-gc-freeze", action="store_true", help="Agent(freeze_gc=False)")
+    p.add_argument("--tap", action="store_true", help="record same-clock State latency")
     args = p.parse_args(argv)
 
     cfg = load_config(args.config)
@@ -141,12 +175,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.raw_listen
         else None
     )
+    tap = StateTap(agent) if args.tap else None
     resets = [0]
 
     def reset() -> None:
         _reset_agent(agent)
         if raw is not None:
             raw.reset()
+        if tap is not None:
+            tap.reset()
         resets[0] += 1
 
     stop = worker_signals(reset)
@@ -174,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     if raw is not None:
         out["raw"] = raw.close()
+    if tap is not None:
+        out["tap_latency_ms"] = tap.report()
     sys.stdout.write(json.dumps(out) + "\n")
     sys.stdout.flush()
     return 0 if error is None else 1

@@ -326,6 +326,80 @@ def world_behind(
     return {"times": times, "dropped_s": round(dropped, 3)}
 
 
+# -- the machine's own stalls ---------------------------------------------------------------
+
+WITNESS = Path(__file__).resolve().parent / "_stall_witness.py"
+WITNESS_RATE_HZ = 500.0
+STALL_MS = (2.0, 10.0)  # a witness period this much longer than its own is a stall
+
+
+WITNESS_WORK_EVERY = 25  # the timed work 20 times a second at 500 Hz
+
+
+def start_witness(
+    group: ProcGroup, name: str, rate_hz: float, rt_priority: int, lifetime_s: float,
+    work_every: int = 0,
+) -> tuple[Proc, Path]:
+    """A :mod:`_stall_witness` process ticking at ``rate_hz`` (``work_every``: timing its
+    fixed work every that many ticks); its stamps go to the file returned, written when
+    it is stopped."""
+    out = group.workdir / f"{name}.ticks"
+    argv = [sys.executable, str(WITNESS), "--rate", f"{rate_hz:g}", "--out", str(out),
+            "--rt-priority", str(rt_priority), "--duration", f"{lifetime_s:g}",
+            "--work-every", str(work_every)]
+    return group.spawn(name, argv), out
+
+
+def witness_ticks(path: Path) -> np.ndarray:
+    """A stopped witness's tick stamps (wall ns)."""
+    try:
+        return np.fromfile(path, dtype="<i8")
+    except OSError:
+        return np.zeros(0, dtype="<i8")
+
+
+def witness_work(path: Path) -> np.ndarray:
+    """A stopped witness's timed work, rows of (tick stamp, wall ns of the work); empty
+    without ``work_every``."""
+    return witness_ticks(Path(f"{path}.work")).reshape(-1, 2)
+
+
+def _between(t: np.ndarray, since_ns: int | None, until_ns: int | None) -> np.ndarray:
+    keep = np.ones(t.shape, dtype=bool)
+    if since_ns is not None:
+        keep &= t >= since_ns
+    if until_ns is not None:
+        keep &= t <= until_ns
+    return keep
+
+
+def witness_report(
+    ticks: np.ndarray, rate_hz: float, since_ns: int | None = None, until_ns: int | None = None,
+    work: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """What the witness saw between two wall times: its ticks, its stalls (periods at
+    least ``STALL_MS`` longer than its own, each count), the longest, the seconds lost,
+    and its jitter ``|period - 1/rate|`` p99, as an agent's is taken; with ``work``
+    (:func:`witness_work`), the fixed work's wall time p50 and p90 in us."""
+    t = ticks[_between(ticks, since_ns, until_ns)]
+    period_ms = np.diff(t) / 1e6
+    over = period_ms - 1e3 / rate_hz
+    out: dict[str, Any] = {"ticks": int(t.size), "rate_hz": rate_hz}
+    for limit in STALL_MS:
+        out[f"stalls_over_{limit:g}ms"] = int(np.count_nonzero(over >= limit))
+    out["longest_ms"] = round(float(over.max()), 2) if over.size else None
+    out["lost_s"] = round(float(over[over >= STALL_MS[0]].sum()) / 1e3, 3)
+    out["jitter_p99_ms"] = (
+        round(float(np.percentile(np.abs(over), 99)), 3) if over.size else None
+    )
+    if work is not None and work.size:
+        w = work[_between(work[:, 0], since_ns, until_ns), 1] / 1e3
+        if w.size:
+            out["work_us_p50"] = round(float(np.percentile(w, 50)), 1)
+            out["work_us_p90"] = round(float(np.percentile(w, 90)), 1)
+    return out
+
+
 def make_workdir(prefix: str) -> Path:
     return Path(tempfile.mkdtemp(prefix=prefix))
 

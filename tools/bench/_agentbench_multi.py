@@ -40,9 +40,17 @@ import _thread_cpu
 import zenoh
 from _worker_signals import worker_signals
 
+import fleet.agent
 from fleet.agent import Agent, run_together
 from fleet.bus import isolated_config
 from fleet.config import load_config
+
+
+def _restart_grid(due: float, now: float, period_s: float) -> tuple[float, bool]:
+    """The agents' overrun rule before 2026-12-15 (``--overrun-restarts-grid``): after a
+    missed deadline the grid restarts where the step ended."""
+    nxt = due + period_s
+    return (nxt, False) if nxt > now else (now, True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,7 +66,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-gc-freeze", action="store_true", help="Agent(freeze_gc=False)")
     p.add_argument("--one-thread", action="store_true",
                    help="all the loops on one thread (fleet.agent.run_together)")
+    p.add_argument("--overrun-restarts-grid", action="store_true",
+                   help="the loops' overrun rule before 2026-12-15, for comparison")
     args = p.parse_args(argv)
+    if args.overrun_restarts_grid:
+        fleet.agent.next_deadline = _restart_grid
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
     if args.threads_rt:

@@ -72,6 +72,7 @@ BARE_WORKER = HERE / "_agentbench_bare.py"
 MULTI_WORKER = HERE / "_agentbench_multi.py"
 TARGET_AGENT_P99_MS = 1.0  # 16 agents at 100 Hz
 TARGET_BARE_P99_MS = 0.1  # 32 bare processes at 100 Hz
+WITNESS_RT = 20  # above the agents' loops (--rt-priority, --threads-rt): only the machine delays it
 START_BUDGET_S = 180.0  # all N processes of a row must be up within this
 FRESH_S = 2.0  # a final diag older than this before the window's end is stale
 
@@ -146,7 +147,9 @@ def _measure(
     cpu = c.cpu_between(mark0, mark1)
     per = cpu["per_proc_cores"]
     cpu["emulator_cores"] = sum(v for k, v in per.items() if k.startswith("emulator"))
-    cpu["workers_cores"] = sum(v for k, v in per.items() if not k.startswith("emulator"))
+    cpu["workers_cores"] = sum(
+        v for k, v in per.items() if not k.startswith(("emulator", "witness")))
+    cpu["witness_cores"] = sum(v for k, v in per.items() if k.startswith("witness"))
     cpu["load_average_start"] = load
     cpu["load_average_end"] = c.load_average()
     return cpu, reset_ns, time.time_ns()
@@ -209,6 +212,7 @@ class AgentSetup:
     gc_freeze: bool = True
     emulator_rt: int = 0
     emulator_shards: int = 1
+    overrun_restarts_grid: bool = False  # the loops' old overrun rule, for comparison
 
     @property
     def label(self) -> str:
@@ -222,6 +226,7 @@ class AgentSetup:
             + ("" if self.gc_freeze else " no-gc-freeze")
             + (f" emu-rt{self.emulator_rt}" if self.emulator_rt else "")
             + (f" emu/{self.emulator_shards}" if self.emulator_shards > 1 else "")
+            + (" restart-grid" if self.overrun_restarts_grid else "")
         )
 
 
@@ -239,6 +244,9 @@ def run_agents(
     lifetime = 2 * START_BUDGET_S + settle_s + duration_s + 60.0  # the safety net
     freeze = () if setup.gc_freeze else ("--no-gc-freeze",)
     try:
+        witness, witness_path = c.start_witness(
+            group, "witness", c.WITNESS_RATE_HZ, WITNESS_RT, lifetime + 60.0,
+            c.WITNESS_WORK_EVERY)
         devices = _start_emulators(group, workdir, name, n, rate, lifetime + 60.0,
                                    setup.emulator_shards)
         if setup.emulator_rt:
@@ -258,7 +266,9 @@ def run_agents(
             procs, ports = _spawn_groups(group, cfg_path, ids, devices, k, lifetime,
                                          60.0 + 10.0 * k, setup.rt_priority, setup.shared,
                                          (*multi_extra, *freeze,
-                                          *(("--one-thread",) if setup.one_thread else ())))
+                                          *(("--one-thread",) if setup.one_thread else ()),
+                                          *(("--overrun-restarts-grid",)
+                                            if setup.overrun_restarts_grid else ())))
         c.log(f"  {n} agents listening after {time.monotonic() - t0:.1f} s")
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 30.0):
@@ -278,6 +288,9 @@ def run_agents(
         if setup.per_process > 1:
             group.stop(procs)
             thread_cpu = _thread_cpu_per_agent([c.read_json_stdout(p, 10.0) for p in procs], n)
+        group.stop([witness])
+        machine = c.witness_report(c.witness_ticks(witness_path), c.WITNESS_RATE_HZ,
+                                   reset_ns, end_ns, c.witness_work(witness_path))
     finally:
         if observer is not None:
             observer.close()
@@ -323,6 +336,7 @@ def run_agents(
         "emulator_behind": behind,
         "emulator_behind_in_window": behind_in_window,
         "thread_cpu_ms_per_agent_s": thread_cpu,
+        "machine_stalls": machine,
         "cpu": cpu,
         "per_process": per,
     }
@@ -420,6 +434,12 @@ def render(rows: list[dict[str, Any]]) -> bool:
             note += (f"  (emulator's world fell behind {eb['times']} times, "
                      f"{eb['dropped_s']:.2f} s dropped; in the window {ew.get('times', '?')} "
                      f"times, {ew.get('dropped_s', 0.0):.2f} s)")
+        ms = r.get("machine_stalls")
+        if ms:
+            note += (f"  (machine stalls in the window: {ms['stalls_over_2ms']} >= 2 ms, "
+                     f"{ms['stalls_over_10ms']} >= 10 ms, longest {ms['longest_ms']} ms; "
+                     f"its fixed work took {ms.get('work_us_p50')} us p50, "
+                     f"{ms.get('work_us_p90')} p90)")
         steal = r.get("cpu", {}).get("steal_cores", 0.0)
         if steal >= 0.005:
             note += f"  (hypervisor steal {steal:.3f} cores)"
@@ -532,6 +552,13 @@ def _on_off(text: str) -> list[bool]:
         raise argparse.ArgumentTypeError(f"{text!r}: give on, off or on,off") from None
 
 
+def _overrun_rules(text: str) -> list[str]:
+    rules = [x.strip() for x in text.split(",") if x.strip()]
+    if not rules or any(r not in ("grid", "restart") for r in rules):
+        raise argparse.ArgumentTypeError(f"{text!r}: give grid, restart or grid,restart")
+    return rules
+
+
 def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x.strip()]
 
@@ -588,6 +615,10 @@ def main(argv: list[str] | None = None) -> int:
     _row_list(p, "--emulator-rt", _ints, 0, "P,...",
               "every thread of the emulator SCHED_FIFO at P once it is up (0: normal), as "
               "hardware is never late for the agents")
+    _row_list(p, "--overrun", _overrun_rules, "grid", "grid,restart",
+              "K > 1 rows: after a missed deadline the loop keeps its grid (grid, "
+              "fleet.agent.next_deadline) or restarts it where the step ended (restart, "
+              "the rule before 2026-12-15)")
     _row_list(p, "--emulator-shards", _ints, 1, "K,...",
               "the robots' boards and tags served by K fleet emulate processes, a block "
               "each (one interpreter runs out at about 32 robots)")
@@ -609,10 +640,10 @@ def main(argv: list[str] | None = None) -> int:
                     "none": [],
                 }[args.baseline]
                 setups = [] if args.no_agents else [
-                    AgentSetup(k, sh, ot, rt, fz, erp, es)
-                    for (k, sh, ot), rt, fz, erp, es in itertools.product(
+                    AgentSetup(k, sh, ot, rt, fz, erp, es, og == "restart")
+                    for (k, sh, ot), rt, fz, erp, es, og in itertools.product(
                         args.per_process, args.rt_priority, args.gc_freeze, args.emulator_rt,
-                        args.emulator_shards)
+                        args.emulator_shards, args.overrun)
                 ]
                 todo: list[str | AgentSetup] = [*subs, *setups]
                 for what in todo:

@@ -83,6 +83,7 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
                 c.endpoint(raw_ports[i]),
                 "--raw-rate",
                 f"{rate_hz:g}",
+                "--tap",
             ]
             for q in agent_ports[:i]:
                 argv += ["--connect", c.endpoint(q)]
@@ -144,6 +145,7 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
         res = results.get(receiver) or {}
         raw_samples = (res.get("raw") or {}).get("latency_ms", {}).get(sender, [])
         raw = c.percentiles(raw_samples)
+        tap = c.percentiles(res.get("tap_latency_ms", {}).get(sender, []))
         nb = final.get(receiver, {}).get("neighbours", {}).get(sender, {})
         lat = nb.get("latency_ms") or {}
         # per-second age means/maxima from diags inside the window (after the reset second)
@@ -174,6 +176,12 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
                     else None
                 ),
                 "raw_ms": raw,
+                "same_clock_ms": tap,
+                "ratio_p50_same_clock": (
+                    tap["p50"] / raw["p50"]
+                    if tap["p50"] is not None and raw["p50"] not in (None, 0.0)
+                    else None
+                ),
                 "agent_ms": {k: lat.get(k) for k in ("p50", "p99", "max")},
                 "ratio_p50": ratio,
                 "offset_ms": nb.get("offset_ms"),
@@ -211,6 +219,7 @@ def render(out: dict[str, Any]) -> bool:
     print(f"CPU in use: machine {cpu['machine_cores']:.2f} of {cpu['ncpu']} cores ({per})")
     print(f"  {'one-way latency':<26} {'n':>6} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8}  note")
     ok = True
+    ok_same = True
     for r in out["rows"]:
         raw, ag, age = r["raw_ms"], r["agent_ms"], r["age_at_use_ms"]
         d = r["direction"]
@@ -224,6 +233,13 @@ def render(out: dict[str, Any]) -> bool:
             f"  {'agent ' + d:<26} {'diag':>6} {c.fmt(ag['p50']):>8} {c.fmt(ag['p99']):>8} "
             f"{c.fmt(ag['max']):>8}  {verdict} (clock-sync offset {c.fmt(r['offset_ms'], 4)} ms)"
         )
+        tap, r3 = r["same_clock_ms"], r["ratio_p50_same_clock"]
+        print(
+            f"  {'  agent, same clock':<26} {tap['n']:>6} {c.fmt(tap['p50']):>8} "
+            f"{c.fmt(tap['p99']):>8} {c.fmt(tap['max']):>8}  "
+            + ("—" if r3 is None else f"{r3:.2f}x raw p50 (every State, this host's clock)")
+        )
+        ok_same &= r3 is not None and r3 <= TARGET_RATIO
         r2 = r["ratio_p50_minus_offset"]
         print(
             f"  {'  agent minus offset':<26} {'':>6} {c.fmt(r['agent_minus_offset_p50_ms']):>8} "
@@ -237,10 +253,14 @@ def render(out: dict[str, Any]) -> bool:
         )
         ok &= ratio is not None and ratio <= TARGET_RATIO
     print(
-        f"target agent p50 <= {TARGET_RATIO:g} x raw p50, both directions: "
-        + ("met" if ok else "MISSED")
+        f"target agent p50 <= {TARGET_RATIO:g} x raw p50, both directions, the agent's own "
+        "figure (its clock-sync error included): " + ("met" if ok else "MISSED")
     )
-    return ok
+    print(
+        f"target agent p50 <= {TARGET_RATIO:g} x raw p50, both directions, on the shared "
+        "clock: " + ("met" if ok_same else "MISSED")
+    )
+    return ok and ok_same
 
 
 def main(argv: list[str] | None = None) -> int:
