@@ -331,8 +331,6 @@ def world_behind(
 WITNESS = Path(__file__).resolve().parent / "_stall_witness.py"
 WITNESS_RATE_HZ = 500.0
 STALL_MS = (2.0, 10.0)  # a witness period this much longer than its own is a stall
-
-
 WITNESS_WORK_EVERY = 25  # the timed work 20 times a second at 500 Hz
 
 

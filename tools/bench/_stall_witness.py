@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         due += period_ns
         if due <= now:  # missed: skip to the next deadline ahead, as the agent does
             due = now + period_ns - (now - due) % period_ns
-        time.sleep((due - time.monotonic_ns()) / 1e9 if due > time.monotonic_ns() else 0)
+        time.sleep(max(0, due - time.monotonic_ns()) / 1e9)
     for arr, path in ((stamps, args.out), (work, args.out + ".work")):
         if arr is work and not every:
             continue
@@ -79,11 +79,13 @@ WORK_ITERATIONS = 2000
 
 
 def _timed_work() -> int:
+    """Wall ns of ``WORK_ITERATIONS`` turns of integer arithmetic (CPython runs every
+    turn; nothing here is optimised away)."""
     t0 = time.perf_counter_ns()
     acc = 0
     for i in range(WORK_ITERATIONS):
         acc = (acc + i * i) & 0xFFFF
-    return time.perf_counter_ns() - t0 + (acc & 0)
+    return time.perf_counter_ns() - t0
 
 
 if __name__ == "__main__":

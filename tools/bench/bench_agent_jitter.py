@@ -625,6 +625,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="smoke run: 4 robots, 100 Hz, 5 s")
     p.add_argument("--json", metavar="OUT", help="write every row (and per process) here")
     args = p.parse_args(argv)
+    if "restart" in args.overrun and any(k == 1 for k, _, _ in args.per_process):
+        p.error("--overrun restart swaps the rule in the K > 1 workers only: give "
+                "--per-process K with K > 1")
     if args.quick:
         args.robots, args.rates, args.duration, args.settle = [4], [100.0], 5.0, 1.0
     c.sigterm_as_interrupt()
