@@ -30,11 +30,10 @@ import os
 import select
 import threading
 import time
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 from sim_hw.pty_device import PtyDevice
-from sim_hw.world import RealtimeSchedule, World
+from sim_hw.world import RealtimeSchedule, ThreadRunner, World
 
 __all__ = ["DeviceLoop"]
 
@@ -63,8 +62,15 @@ class _Slot:
         self.due_ns: int | None = None
 
 
-class DeviceLoop:
-    """Serve devices (and step ``world`` at ``rate_hz`` x ``speed``) from one thread."""
+class DeviceLoop(ThreadRunner):
+    """Serve devices (and step ``world`` at ``rate_hz`` x ``speed``) from one thread.
+
+    ``start()`` serves the devices added so far (and any added later); ``stop()`` joins
+    the thread and re-raises the world's error, if any. Devices still on the loop are not
+    stopped: each one's own ``stop()`` closes it (and, the loop gone, lets go of it from
+    the caller's thread)."""
+
+    _what = "device loop"
 
     def __init__(
         self,
@@ -74,69 +80,33 @@ class DeviceLoop:
         *,
         name: str = "sim_hw-devices",
     ) -> None:
+        super().__init__(name)
         self.world = world
         self.rate_hz, self.speed = rate_hz, speed
         # Built now so that a bad rate fails here; built again, from now, in start().
         self._schedule = RealtimeSchedule(rate_hz, speed) if world is not None else None
-        self._name = name
         self._lock = threading.Lock()
         self._slots: dict[_Device, _Slot] = {}
         self._joining: list[_Device] = []
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
         self._wake_r, self._wake_w = -1, -1
         self.ticks = 0
 
     # ------------------------------------------------------------- lifecycle
 
-    @property
-    def running(self) -> bool:
-        """True while the serving thread is alive."""
-        return self._thread is not None and self._thread.is_alive()
-
-    def start(self) -> Self:
-        """Start serving the devices added so far (and any added later); runs once."""
-        if self._thread is not None:
-            raise RuntimeError("DeviceLoop already started")
+    def _starting(self) -> None:
         self._ensure_pipe()
         if self._schedule is not None:
             self._schedule = RealtimeSchedule(self.rate_hz, self.speed)
-        self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
-        self._thread.start()
-        return self
 
-    def stop(self, timeout: float | None = 5.0) -> None:
-        """Stop serving and join the thread; re-raise the world's error, if any.
+    def _wake(self) -> None:
+        self.wake()
 
-        Devices still on the loop are not stopped: each one's own ``stop()`` closes it
-        (and, the loop gone, lets go of it from the caller's thread).
-        """
-        self._stop.set()
-        if self._thread is not None:
-            self.wake()
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                raise TimeoutError(f"device loop did not stop within {timeout} s")
+    def _stopped(self) -> None:
         for fd in (self._wake_r, self._wake_w):
             if fd >= 0:
                 with contextlib.suppress(OSError):
                     os.close(fd)
         self._wake_r = self._wake_w = -1
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
     # ------------------------------------------------------------- devices
 

@@ -64,6 +64,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
+from typing import Self
 
 import numpy as np
 import numpy.typing as npt
@@ -73,6 +74,7 @@ __all__ = [
     "WHEEL_ANGLES_RAD",
     "RealtimeSchedule",
     "RobotState",
+    "ThreadRunner",
     "World",
     "WorldClock",
     "WorldConfig",
@@ -599,6 +601,80 @@ def _ticks(angle: FloatArray, ticks_per_rev: int) -> npt.NDArray[np.int32]:
 # --------------------------------------------------------------------------- real time
 
 
+def check_rate(rate_hz: float, speed: float) -> None:
+    """A world's stepping rate and speed factor, or ``ValueError`` naming the bad one."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0.0):
+        raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
+    if math.isnan(speed) or speed <= 0.0:
+        raise ValueError(f"speed must be > 0, got {speed!r}")
+
+
+class ThreadRunner:
+    """What runs on one daemon thread of its own: ``start()`` once, ``stop()`` sets the
+    stop event, joins the thread and re-raises whatever the thread recorded in
+    ``_error``, so a crash is not silently lost; a context manager. Subclasses give
+    ``_run`` and may hook ``_starting`` (before the thread), ``_wake`` (to cut a wait
+    short) and ``_stopped`` (after the join)."""
+
+    _what = "thread"  # for the timeout's message
+
+    def __init__(self, thread_name: str) -> None:
+        self._thread_name = thread_name
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    @property
+    def running(self) -> bool:
+        """True while the thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> Self:
+        """Start the thread; it runs once."""
+        if self._thread is not None:
+            raise RuntimeError(f"{type(self).__name__} already started")
+        self._starting()
+        self._thread = threading.Thread(target=self._run, name=self._thread_name, daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float | None = 5.0) -> None:
+        """Stop and join the thread; re-raise its error, if any."""
+        self._stop.set()
+        if self._thread is not None:
+            self._wake()
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise TimeoutError(f"{self._what} did not stop within {timeout} s")
+        self._stopped()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def _starting(self) -> None:
+        pass
+
+    def _wake(self) -> None:
+        pass
+
+    def _stopped(self) -> None:
+        pass
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+
 class RealtimeSchedule:
     """When the world's next step is due on ``clock``, and the catch-up rule.
 
@@ -619,10 +695,7 @@ class RealtimeSchedule:
         max_catchup_s: float = 0.25,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        if not (math.isfinite(rate_hz) and rate_hz > 0.0):
-            raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
-        if math.isnan(speed) or speed <= 0.0:
-            raise ValueError(f"speed must be > 0, got {speed!r}")
+        check_rate(rate_hz, speed)
         self.dt = 1.0 / rate_hz
         self.period = self.dt / speed  # 0.0 for speed=math.inf: as fast as possible
         self.max_catchup_s = max_catchup_s
@@ -683,48 +756,22 @@ def run_realtime(
     return ticks
 
 
-class WorldClock:
+class WorldClock(ThreadRunner):
     """Runs :func:`run_realtime` on a daemon thread; a context manager.
 
     ``stop()`` sets the stop event, joins the thread and re-raises whatever the loop
     raised, so a crashed physics thread is not silently lost.
     """
 
+    _what = "world clock thread"
+
     def __init__(self, world: World, rate_hz: float = 1000.0, speed: float = 1.0) -> None:
-        if not (math.isfinite(rate_hz) and rate_hz > 0.0):
-            raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
-        if math.isnan(speed) or speed <= 0.0:
-            raise ValueError(f"speed must be > 0, got {speed!r}")
+        check_rate(rate_hz, speed)
+        super().__init__("sim_hw-world-clock")
         self.world = world
         self.rate_hz = rate_hz
         self.speed = speed
         self.ticks = 0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
-
-    @property
-    def running(self) -> bool:
-        """True while the stepping thread is alive."""
-        return self._thread is not None and self._thread.is_alive()
-
-    def start(self) -> None:
-        """Start stepping; a clock runs once."""
-        if self._thread is not None:
-            raise RuntimeError("WorldClock already started")
-        self._thread = threading.Thread(target=self._run, name="sim_hw-world-clock", daemon=True)
-        self._thread.start()
-
-    def stop(self, timeout: float | None = 5.0) -> None:
-        """Stop stepping and join the thread; re-raise the loop's error, if any."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                raise TimeoutError(f"world clock thread did not stop within {timeout} s")
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
 
     def _run(self) -> None:
         try:
@@ -732,15 +779,3 @@ class WorldClock:
         except BaseException as exc:  # handed to stop(), the thread has no other outlet
             _log.exception("world clock stopped by an error")
             self._error = exc
-
-    def __enter__(self) -> WorldClock:
-        self.start()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()

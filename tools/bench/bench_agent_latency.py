@@ -59,6 +59,10 @@ import numpy as np
 TARGET_RATIO = 1.5
 
 
+def _ratio(agent_ms: float | None, raw_ms: float | None) -> float | None:
+    return agent_ms / raw_ms if agent_ms is not None and raw_ms else None
+
+
 def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
     workdir = c.make_workdir("agentbench-latency-")
     name = f"latbench{os.getpid()}"
@@ -156,11 +160,7 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
         ]
         age_means = [a["age_ms"] for a in ages if a.get("age_ms") is not None]
         age_maxes = [a["age_max_ms"] for a in ages if a.get("age_max_ms") is not None]
-        ratio = (
-            lat["p50"] / raw["p50"]
-            if lat.get("p50") is not None and raw["p50"] not in (None, 0.0)
-            else None
-        )
+        ratio = _ratio(lat.get("p50"), raw["p50"])
         off = nb.get("offset_ms")
         # On one host the true offset is 0: the agent's figure minus the final offset
         # estimate is its latency without the clock-sync error (approximately: the
@@ -170,18 +170,10 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
             {
                 "direction": f"{sender}->{receiver}",
                 "agent_minus_offset_p50_ms": p50_no_off,
-                "ratio_p50_minus_offset": (
-                    p50_no_off / raw["p50"]
-                    if p50_no_off is not None and raw["p50"] not in (None, 0.0)
-                    else None
-                ),
+                "ratio_p50_minus_offset": _ratio(p50_no_off, raw["p50"]),
                 "raw_ms": raw,
                 "same_clock_ms": tap,
-                "ratio_p50_same_clock": (
-                    tap["p50"] / raw["p50"]
-                    if tap["p50"] is not None and raw["p50"] not in (None, 0.0)
-                    else None
-                ),
+                "ratio_p50_same_clock": _ratio(tap["p50"], raw["p50"]),
                 "agent_ms": {k: lat.get(k) for k in ("p50", "p99", "max")},
                 "ratio_p50": ratio,
                 "offset_ms": nb.get("offset_ms"),
