@@ -66,6 +66,7 @@ from fleet.messages import (
     pose_key,
     robot_of_key,
     state_key,
+    state_of_sender,
 )
 
 __all__ = [
@@ -587,12 +588,50 @@ class Bus:
         counted as ``callback_error``. Live until :meth:`close`.
         """
         on_sample = self._state_handler(callback, known_ids, include_self, kind)
-        for key in self._state_keys(senders, kind):
+        if senders is None:
+            handlers = [(self._state_keys(None, kind)[0], on_sample)]
+        else:
+            chosen = list(senders)
+            handlers = [
+                (key, self._sender_handler(on_sample, callback, s, known_ids, include_self))
+                for s, key in zip(chosen, self._state_keys(chosen, kind), strict=True)
+            ]
+        for key, handler in handlers:
             self._declared.append(
                 self._open_session().declare_subscriber(
-                    key, _direct(on_sample), allowed_origin=self._origin(include_self)
+                    key, _direct(handler), allowed_origin=self._origin(include_self)
                 )
             )
+
+    def _sender_handler(
+        self,
+        general: Callable[[zenoh.Sample], None],
+        callback: StateCallback,
+        sender: str,
+        known_ids: Set[str] | None,
+        include_self: bool,
+    ) -> Callable[[zenoh.Sample], None]:
+        """The handler of ``sender``'s own key: a plainly valid State of ``sender``
+        (:func:`~fleet.messages.state_of_sender`) goes straight to ``callback``; anything
+        else to ``general``, which drops and counts it as on a shared key. Why: the
+        sender is known, and every line of Python skipped on the Zenoh thread that has just
+        woken up shortens the State's way to the controller (``tools/bench/README.md``)."""
+        if (known_ids is not None and sender not in known_ids) or (
+            sender == self.robot_id and not include_self
+        ):
+            return general
+        put = zenoh.SampleKind.PUT
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            state = None
+            if sample.kind == put:
+                state = state_of_sender(sample.payload.to_bytes(), sender)
+            if state is None:
+                general(sample)
+            else:
+                self._deliver(callback, state)
+
+        return on_sample
 
     def poll_states(
         self,
@@ -664,15 +703,19 @@ class Bus:
             if state.id != sender:
                 self._count(self._drops, KEY_MISMATCH)
                 return
-            with self._lock:
-                self._accepted += 1
-            try:
-                callback(state)
-            except Exception:
-                log.exception("state callback failed")
-                self._count(self._drops, CALLBACK_ERROR)
+            self._deliver(callback, state)
 
         return on_sample
+
+    def _deliver(self, callback: StateCallback, state: State) -> None:
+        # counted after the callback, so that nothing runs before the receiver's stamp
+        try:
+            callback(state)
+        except Exception:
+            log.exception("state callback failed")
+            self._count(self._drops, CALLBACK_ERROR)
+        with self._lock:
+            self._accepted += 1
 
     def publish_diag(self, payload: bytes) -> None:
         """Publish this robot's diagnostics (an encoded :mod:`fleet.diag` map)."""

@@ -281,9 +281,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     em.add_argument(
         "--serving",
-        choices=("loop", "threads"),  # sim_hw.emulator.SERVING_MODES, not imported here
+        choices=("loop", "grid", "threads"),  # sim_hw.emulator.SERVING_MODES, not imported here
         default="loop",
         help="loop (default): one thread serves every device and steps the world; "
+        "grid: that thread serves the devices only at the world's 1 kHz steps, as board "
+        "firmware would (replies wait up to 1 ms; an agent's write no longer wakes it); "
         "threads: a thread per device and one for the world (the same bytes, more CPU)",
     )
     em.set_defaults(func=cmd_emulate)

@@ -84,6 +84,7 @@ __all__ = [
     "pose_key",
     "robot_of_key",
     "state_key",
+    "state_of_sender",
     "survey_key",
 ]
 
@@ -307,10 +308,11 @@ def _real(value: object) -> float | None:
     return None
 
 
-def _state_fast(obj: dict[str, object]) -> State | None:
+def _state_fast(obj: dict[str, object], sender: str | None = None) -> State | None:
     """The State of a map that plainly passes :class:`_StateWire` (exact types, in range,
     finite), built without pydantic; None for anything else, which pydantic then judges
     and names. It accepts a subset of what the model accepts, with the same values.
+    ``sender``: a valid id the State's must equal (it then needs no other check).
 
     Why: a receiver decodes every in-neighbour's State and every pose on a Zenoh thread
     that has just woken up, where the decode measured 36 us (p50) against 4 us in a warm
@@ -323,8 +325,11 @@ def _state_fast(obj: dict[str, object]) -> State | None:
     ready = obj.get("ready", True)
     go_ns = obj.get("go_ns", 0)
     if not (
-        type(rid) is str
-        and _ID_RE.fullmatch(rid) is not None
+        (
+            rid == sender
+            if sender is not None
+            else type(rid) is str and _ID_RE.fullmatch(rid) is not None
+        )
         and _count_ok(seq)
         and _count_ok(t_ns)
         and _count_ok(go_ns)
@@ -338,8 +343,26 @@ def _state_fast(obj: dict[str, object]) -> State | None:
     x, y, vx, vy = _real(pos[0]), _real(pos[1]), _real(vel[0]), _real(vel[1])
     if x is None or y is None or vx is None or vy is None:
         return None
+    assert isinstance(rid, str)
     assert isinstance(seq, int) and isinstance(t_ns, int) and isinstance(go_ns, int)
     return State(rid, seq, t_ns, (x, y), (vx, vy), ready=ready, go_ns=go_ns)
+
+
+def state_of_sender(data: bytes | bytearray | memoryview, sender: str) -> State | None:
+    """The State in ``data`` if it is a plainly valid one of robot ``sender`` (a valid id
+    the caller has checked), else None: then :func:`decode_state` says what is wrong.
+
+    Why: on a subscription to one sender's key the sender is known, so the checks that
+    find it (the key's parsing, the id's pattern, the fleet's ids) need not run on the
+    Zenoh thread that has just woken up, where each line of Python is slow (the key check
+    and the decode measured 26 and 34 us p50 there, 90 us the whole callback)."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        return None
+    try:
+        obj = msgpack.unpackb(data, raw=False, use_list=False)
+    except Exception:
+        return None
+    return _state_fast(obj, sender) if type(obj) is dict else None
 
 
 def decode_state(data: bytes | bytearray | memoryview, known_ids: Set[str] | None = None) -> State:

@@ -18,6 +18,17 @@ is logged and let go, as a device thread that crashed would end; the others go o
 world step that raises ends the loop, and :meth:`DeviceLoop.stop` re-raises it (as
 :class:`~sim_hw.world.WorldClock` does).
 
+On the grid (``on_grid=True``) the loop wakes only at the world's steps, as a board's
+firmware runs a fixed-rate main loop: at each step it takes what the ptys hold, runs the
+devices' due timers and answers, so requests wait for the next step (at most one
+period, 1 ms at the default rate) and a client's write no longer wakes the emulator at
+once. Why: on a small machine the loop's turn for a wheel command (about 0.3 ms,
+waking on the command) ran at the very moment the agent that sent it published its
+State, on the same two cores, and the State waited for it; on the grid the emulator's
+work comes at its own times, uncorrelated with the agents'. It costs about the same CPU
+for 16 to 32 robots and more for a few (it wakes 1,000 times a second whatever the
+traffic). Measured in ``docs/scaling.md`` and ``tools/bench/README.md``.
+
 The loop is a stand-in for :class:`~sim_hw.world.WorldClock`: ``start``, ``stop``,
 ``running`` and ``ticks`` (world steps taken) mean the same.
 """
@@ -68,7 +79,8 @@ class DeviceLoop(ThreadRunner):
     ``start()`` serves the devices added so far (and any added later); ``stop()`` joins
     the thread and re-raises the world's error, if any. Devices still on the loop are not
     stopped: each one's own ``stop()`` closes it (and, the loop gone, lets go of it from
-    the caller's thread)."""
+    the caller's thread). ``on_grid``: serve the devices only at the world's steps (the
+    module docstring); it needs a world."""
 
     _what = "device loop"
 
@@ -79,9 +91,15 @@ class DeviceLoop(ThreadRunner):
         speed: float = 1.0,
         *,
         name: str = "sim_hw-devices",
+        on_grid: bool = False,
     ) -> None:
+        if on_grid and world is None:
+            raise ValueError(
+                "DeviceLoop(on_grid=True) serves at the world's steps: give it a world"
+            )
         super().__init__(name)
         self.world = world
+        self.on_grid = on_grid
         self.rate_hz, self.speed = rate_hz, speed
         # Built now so that a bad rate fails here; built again, from now, in start().
         self._schedule = RealtimeSchedule(rate_hz, speed) if world is not None else None
@@ -146,22 +164,28 @@ class DeviceLoop(ThreadRunner):
 
     def _run(self) -> None:
         ep = select.epoll()
+        # On the grid the loop sleeps on the wake pipe alone and looks at the devices'
+        # epoll (without waiting) once a step; otherwise one epoll holds both.
+        waiter = select.epoll() if self.on_grid else ep
         try:
-            ep.register(self._wake_r, select.EPOLLIN)
-            self._serve(ep)
+            waiter.register(self._wake_r, select.EPOLLIN)
+            self._serve(ep, waiter)
         except BaseException as exc:  # handed to stop(), the thread has no other outlet
             _log.exception("device loop stopped by an error")
             self._error = exc
         finally:
             ep.close()
+            waiter.close()
 
-    def _serve(self, ep: select.epoll) -> None:
+    def _serve(self, ep: select.epoll, waiter: select.epoll) -> None:
         by_fd: dict[int, _Slot] = {}
         active: list[_Slot] = []
         wake_r = self._wake_r
         while not self._stop.is_set():
             timeout = self._timeout(active)
-            events = ep.poll(timeout)
+            events = waiter.poll(timeout)
+            if waiter is not ep:
+                events += ep.poll(0)
             if self._schedule is not None:
                 self._step_world()
             ready: set[_Slot] = set()
@@ -184,6 +208,9 @@ class DeviceLoop(ThreadRunner):
                 active = [s for s in active if s not in ended]
 
     def _timeout(self, active: list[_Slot]) -> float:
+        if self.on_grid:
+            assert self._schedule is not None
+            return max(0.0, self._schedule.next_at - time.monotonic())
         due = [s.due_ns for s in active if s.due_ns is not None]
         wait_ns: float | None = min(due) - time.monotonic_ns() if due else None
         if self._schedule is not None:

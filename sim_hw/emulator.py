@@ -5,7 +5,10 @@ real time, and gives each robot an :class:`~sim_hw.motor_board.EmulatedMotorBoar
 (wheel setpoints in, encoders out) and an :class:`~sim_hw.uwb_tag.EmulatedUwbTag` that
 measures the robot's true world position at the tag's height. By default
 (``serving="loop"``) one :class:`~sim_hw.device_loop.DeviceLoop` thread serves every
-device and steps the world; ``serving="threads"`` gives each device a thread of its own
+device and steps the world; ``serving="grid"`` is that loop serving the devices only at
+the world's steps, as a board's fixed-rate firmware loop would (no wake-up at the
+instant a client writes; replies wait up to a step; :mod:`sim_hw.device_loop`);
+``serving="threads"`` gives each device a thread of its own
 and the world a :class:`~sim_hw.world.WorldClock` (the same bytes and timing, at more
 CPU for a fleet: ``tools/bench/bench_emulator.py``). Each device sits behind its own
 pseudo-terminal; clients open the stable symlinks ``<dir>/<id>-motor`` and
@@ -61,7 +64,7 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-SERVING_MODES = ("loop", "threads")
+SERVING_MODES = ("loop", "grid", "threads")
 
 # Ids become file names in the device directory: no separators, no hidden files.
 _ID_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
@@ -194,8 +197,11 @@ class FleetEmulator:
         )
         self.serving = serving
         self.clock: DeviceLoop | WorldClock = (
-            DeviceLoop(self.world, rate_hz=rate_hz, speed=speed, name="sim_hw-emulator")
-            if serving == "loop"
+            DeviceLoop(
+                self.world, rate_hz=rate_hz, speed=speed, name="sim_hw-emulator",
+                on_grid=serving == "grid",
+            )
+            if serving in ("loop", "grid")
             else WorldClock(self.world, rate_hz=rate_hz, speed=speed)
         )
         self._index = {r.id: i for i, r in enumerate(robots)}

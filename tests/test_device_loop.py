@@ -1,4 +1,5 @@
-"""One DeviceLoop thread serving several emulated devices on real ptys, and its world."""
+"""One DeviceLoop thread serving several emulated devices on real ptys, and its world;
+each test of the shared fixture runs with the loop waking on input and on the grid."""
 
 from __future__ import annotations
 
@@ -34,9 +35,16 @@ def _tag(
 
 
 class Served:
-    def __init__(self, tmp_path: Path, tag_cls: type[EmulatedUwbTag] = EmulatedUwbTag) -> None:
+    def __init__(
+        self,
+        tmp_path: Path,
+        tag_cls: type[EmulatedUwbTag] = EmulatedUwbTag,
+        *,
+        on_grid: bool = False,
+        rate_hz: float = 1000.0,
+    ) -> None:
         self.world = World(WorldConfig(), starts=STARTS)
-        self.loop = DeviceLoop(self.world)
+        self.loop = DeviceLoop(self.world, rate_hz=rate_hz, on_grid=on_grid)
         self.boards = [
             EmulatedMotorBoard(self.world, i, link_dir=tmp_path, name=f"r{i}-motor")
             for i in range(len(STARTS))
@@ -52,10 +60,10 @@ class Served:
         self.loop.stop()
 
 
-@pytest.fixture
-def served(tmp_path: Path) -> Iterator[Served]:
+@pytest.fixture(params=[False, True], ids=["on-input", "on-grid"])
+def served(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Served]:
     before = set(threading.enumerate())
-    s = Served(tmp_path)
+    s = Served(tmp_path, on_grid=request.param)
     try:
         yield s
     finally:
@@ -183,6 +191,31 @@ def test_the_world_keeps_its_schedule_faster_than_real_time() -> None:
     assert world.time_s == pytest.approx(loop.ticks / 500.0)
     frozen = world.time_s
     assert not world.wait_for_time(frozen + 1.0, timeout=0.05)
+
+
+def test_on_the_grid_a_request_waits_for_the_next_world_step(tmp_path: Path) -> None:
+    # 10 Hz steps: a request sent right after the reply to the last one (itself sent at
+    # a step) waits most of a 100 ms period; on input it would be answered at once (that
+    # way round, this test fails with waits of 0.1 ms). One short wait is allowed: a
+    # stall of the loop's thread past a step makes the next one come at once.
+    s = Served(tmp_path, on_grid=True, rate_hz=10.0)
+    motor = MotorBoard(s.boards[0].path, timeout_s=1.0)
+    try:
+        motor.info()  # lands the client on the grid: this reply came at a step
+        waits = []
+        for _ in range(5):
+            t0 = time.monotonic()
+            motor.info()
+            waits.append(time.monotonic() - t0)
+        assert sum(w >= 0.05 for w in waits) >= 4, waits
+    finally:
+        motor.close()
+        s.stop()
+
+
+def test_on_the_grid_needs_a_world() -> None:
+    with pytest.raises(ValueError, match="give it a world"):
+        DeviceLoop(None, on_grid=True)
 
 
 def test_bad_rates_are_refused_before_anything_runs() -> None:

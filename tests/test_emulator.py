@@ -51,9 +51,10 @@ class Fleet:
     tags: dict[str, UwbTag]
 
 
-@pytest.fixture(params=["loop", "threads"])
+@pytest.fixture(params=["loop", "grid", "threads"])
 def fleet3(request: pytest.FixtureRequest) -> Iterator[Fleet]:
-    """Three robots, served by one DeviceLoop (the default) or a thread per device."""
+    """Three robots, served by one DeviceLoop (the default), that loop on the world's
+    grid, or a thread per device."""
     threads_before = set(threading.enumerate())
     emu = FleetEmulator(
         [EmulatedRobot(rid, xy) for rid, xy in STARTS.items()], seed=7, serving=request.param
@@ -209,7 +210,7 @@ def test_partial_devices_and_bad_robots() -> None:
             FleetEmulator(robots)
     with pytest.raises(ValueError, match="3 anchors"):
         FleetEmulator([EmulatedRobot("r1", (1.0, 1.0))], [("a1", (0.0, 0.0, 2.0))])
-    with pytest.raises(ValueError, match="serving must be one of loop, threads"):
+    with pytest.raises(ValueError, match="serving must be one of loop, grid, threads"):
         FleetEmulator([EmulatedRobot("r1", (1.0, 1.0))], serving="processes")
 
 

@@ -34,6 +34,7 @@ from fleet.messages import (
     ping_key,
     robot_of_key,
     state_key,
+    state_of_sender,
     survey_key,
 )
 
@@ -429,18 +430,44 @@ _num = st.one_of(
 )
 
 
-@settings(max_examples=300, deadline=None)
-@given(
-    st.fixed_dictionaries(
-        {
-            "id": st.sampled_from(["r1", "a_-9", "R1", "r1\n", "x" * 32, "x" * 33, ""]),
-            "seq": st.one_of(st.integers(-1, 2**63), st.booleans()),
-            "t_ns": st.integers(-1, 2**63),
-            "pos": st.lists(_num, min_size=1, max_size=3),
-            "vel": st.lists(_num, min_size=2, max_size=2),
-        },
-        optional={"ready": st.one_of(st.booleans(), st.integers(0, 1)), "go_ns": _num},
-    )
+_near_valid_state = st.fixed_dictionaries(
+    {
+        "id": st.sampled_from(["r1", "a_-9", "R1", "r1\n", "x" * 32, "x" * 33, ""]),
+        "seq": st.one_of(st.integers(-1, 2**63), st.booleans()),
+        "t_ns": st.integers(-1, 2**63),
+        "pos": st.lists(_num, min_size=1, max_size=3),
+        "vel": st.lists(_num, min_size=2, max_size=2),
+    },
+    optional={"ready": st.one_of(st.booleans(), st.integers(0, 1)), "go_ns": _num},
 )
+
+
+@settings(max_examples=300, deadline=None)
+@given(_near_valid_state)
 def test_fast_state_decode_agrees_on_near_valid_states(obj: dict[str, Any]) -> None:
     test_fast_state_decode_agrees_with_the_model.hypothesis.inner_test(obj)  # type: ignore[attr-defined]
+
+
+@settings(max_examples=300, deadline=None)
+@given(_near_valid_state)
+def test_the_sender_bound_decode_gives_only_what_decode_state_gives(obj: dict[str, Any]) -> None:
+    """state_of_sender (the Bus's path for a sender's own key) accepts nothing that
+    decode_state rejects or gives another robot's id for; what it refuses, the Bus hands
+    to decode_state, which names the problem."""
+    data = msgpack.packb(obj)
+    got = state_of_sender(data, "r1")
+    if got is not None:
+        assert got == decode_state(data, {"r1"})
+        assert got.id == "r1"
+
+
+def test_the_sender_bound_decode_takes_a_plain_state_and_nothing_else() -> None:
+    state = State("r1", 7, 123, (1.0, 2.0), (0.1, -0.2), ready=False, go_ns=5)
+    data = encode_state(state)
+    assert state_of_sender(data, "r1") == state
+    assert state_of_sender(data, "r2") is None  # another robot's State on r2's key
+    assert state_of_sender(b"\xc1", "r1") is None  # not msgpack
+    assert state_of_sender(msgpack.packb([1, 2]), "r1") is None
+    nan_pos = msgpack.packb({**msgpack.unpackb(data), "pos": [math.nan, 0.0]})
+    assert state_of_sender(nan_pos, "r1") is None
+    assert state_of_sender(b"\x90" * (MAX_MESSAGE_BYTES + 1), "r1") is None

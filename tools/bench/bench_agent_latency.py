@@ -1,7 +1,8 @@
 """Benchmark: State latency from publish to use, a real agent against raw Zenoh.
 
     python tools/bench/bench_agent_latency.py [--duration 20] [--rate 50] [--json OUT]
-    python tools/bench/bench_agent_latency.py --quick      # smoke run, < 60 s
+        [--runs 5] [--serving grid,loop]
+    python tools/bench/bench_agent_latency.py --quick      # one run, < 60 s
 
 Setup, all on loopback in one run: one ``fleet emulate`` process serving two emulated
 robots (r1, r2, linked both ways, already in formation), and two worker processes
@@ -37,6 +38,23 @@ Rows, per direction (sender -> receiver):
   period, about half on average), so it is *not* comparable with the raw row: it is the
   effective delay tau the consensus law sees.
 
+``--runs N`` repeats the whole measurement N times, each with fresh processes, and
+ends with the **pooled** rows: every raw sample and every same-clock State sample of
+the runs together, per direction. Why: every loop here (the agents', the raw
+publishers', the emulator's world) runs at a fixed rate, so within one run the instant
+a State or a raw sample is sent keeps its place relative to the others' work for the
+whole window, and a run's p50 says as much about where the processes' start-up put
+those phases as about the agent (single runs with the same code: 0.5x-3.1x). Fresh
+processes draw fresh phases; the pooled p50 is over the draws. The pooled verdict is on
+the same-clock figure; the agent's own figure (a diag's percentiles, which do not pool)
+is judged by the median over the runs of its ratio.
+
+``--serving`` runs the whole measurement once per way the emulator serves its devices
+(``fleet emulate --serving``), one after the other in the same run: ``loop`` wakes on
+every wheel command, at the instant the agent that sent it publishes its State;
+``grid`` serves the devices at the world's 1 kHz steps, at times of its own, as a
+board's firmware loop would (docs/scaling.md).
+
 The machine's load average and CPU use are printed: on a shared 2-core machine other
 work perturbs every row.
 """
@@ -63,7 +81,7 @@ def _ratio(agent_ms: float | None, raw_ms: float | None) -> float | None:
     return agent_ms / raw_ms if agent_ms is not None and raw_ms else None
 
 
-def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
+def run(duration_s: float, rate_hz: float, warmup_s: float, serving: str) -> dict[str, Any]:
     workdir = c.make_workdir("agentbench-latency-")
     name = f"latbench{os.getpid()}"
     cfg_path = workdir / "fleet.toml"
@@ -74,15 +92,15 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
     ids = ["r1", "r2"]
     try:
         c.log(f"workdir {workdir}; starting fleet emulate")
-        devices = c.start_emulator(group, cfg_path, duration_s + warmup_s + 180)
+        devices = c.start_emulator(
+            group, cfg_path, duration_s + warmup_s + 180, extra=("--serving", serving)
+        )
         agent_ports = [c.free_port() for _ in ids]
         raw_ports = [c.free_port() for _ in ids]
         workers = []
         for i, rid in enumerate(ids):
             argv = [
-                *c.agent_argv(
-                    cfg_path, rid, devices, agent_ports[i], duration_s + warmup_s + 120
-                ),
+                *c.agent_argv(cfg_path, rid, devices, agent_ports[i], duration_s + warmup_s + 120),
                 "--raw-listen",
                 c.endpoint(raw_ports[i]),
                 "--raw-rate",
@@ -187,6 +205,7 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
         )
     return {
         "benchmark": "agent_latency",
+        "serving": serving,
         "rate_hz": rate_hz,
         "duration_s": duration_s,
         "window_s": (end_wall_ns - reset_wall_ns) / 1e9,
@@ -202,7 +221,8 @@ def run(duration_s: float, rate_hz: float, warmup_s: float) -> dict[str, Any]:
 
 def render(out: dict[str, Any]) -> bool:
     print(
-        f"Python {out['python']}, {out['ncpu']} CPUs, {out['rate_hz']:g} Hz, "
+        f"emulator serving {out['serving']}: Python {out['python']}, {out['ncpu']} CPUs, "
+        f"{out['rate_hz']:g} Hz, "
         f"window {out['window_s']:.1f} s, load average "
         f"{out['load_average_start'][0]:.2f} -> {out['load_average_end'][0]:.2f}"
     )
@@ -255,6 +275,68 @@ def render(out: dict[str, Any]) -> bool:
     return ok and ok_same
 
 
+def _samples(out: dict[str, Any], receiver: str, sender: str) -> tuple[list[float], list[float]]:
+    """The raw and same-clock samples (ms) of one direction of one run."""
+    res = out["workers"].get(receiver) or {}
+    raw = (res.get("raw") or {}).get("latency_ms", {}).get(sender, [])
+    return raw, res.get("tap_latency_ms", {}).get(sender, [])
+
+
+def render_pooled(outs: list[dict[str, Any]]) -> bool:
+    """The runs of one serving mode, pooled (module docstring); True if the target held."""
+    mode = outs[0]["serving"]
+    print(f"pooled, emulator serving {mode}: {len(outs)} runs of {outs[0]['duration_s']:g} s")
+    print(f"  {'one-way latency':<26} {'n':>6} {'p50 ms':>8} {'p99 ms':>8}  note")
+    ok = True
+    for receiver, sender in (("r2", "r1"), ("r1", "r2")):
+        d = f"{sender}->{receiver}"
+        raw_all: list[float] = []
+        tap_all: list[float] = []
+        for out in outs:
+            raw, tap = _samples(out, receiver, sender)
+            raw_all += raw
+            tap_all += tap
+        raw_p, tap_p = c.percentiles(raw_all), c.percentiles(tap_all)
+        ratio = _ratio(tap_p["p50"], raw_p["p50"])
+        own = [r["ratio_p50"] for out in outs for r in out["rows"] if r["direction"] == d]
+        own_known = [x for x in own if x is not None]
+        own_median = float(np.median(own_known)) if own_known else None
+        per_run = ", ".join(
+            c.fmt(r, 2)
+            for r in (
+                r2["ratio_p50_same_clock"]
+                for out in outs
+                for r2 in out["rows"]
+                if r2["direction"] == d
+            )
+        )
+        print(
+            f"  {'raw zenoh ' + d:<26} {raw_p['n']:>6} {c.fmt(raw_p['p50']):>8} "
+            f"{c.fmt(raw_p['p99']):>8}"
+        )
+        print(
+            f"  {'agent, same clock ' + d:<26} {tap_p['n']:>6} {c.fmt(tap_p['p50']):>8} "
+            f"{c.fmt(tap_p['p99']):>8}  "
+            + ("—" if ratio is None else f"{ratio:.2f}x raw p50 (runs: {per_run})")
+        )
+        print(
+            f"  {'agent, own figure ' + d:<26} {'':>6} {'':>8} {'':>8}  "
+            + (
+                "—"
+                if own_median is None
+                else f"median of the runs' ratios {own_median:.2f}x "
+                f"(runs: {', '.join(c.fmt(x, 2) for x in own)})"
+            )
+        )
+        ok &= ratio is not None and ratio <= TARGET_RATIO
+        ok &= own_median is not None and own_median <= TARGET_RATIO and len(own_known) == len(own)
+    print(
+        f"pooled target agent p50 <= {TARGET_RATIO:g} x raw p50, both directions, "
+        f"emulator serving {mode}: " + ("met" if ok else "MISSED")
+    )
+    return ok
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -264,20 +346,56 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=float, default=1.0, help="s after both drive, before reset")
     p.add_argument("--quick", action="store_true", help="smoke run: 6 s window")
     p.add_argument("--json", metavar="OUT", help="write the rows and environment here")
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=5,
+        metavar="N",
+        help="repeat with fresh processes N times, then pool (the docstring); default 5",
+    )
+    p.add_argument(
+        "--serving",
+        default="grid",
+        metavar="MODE,...",
+        help="the emulator's ways of serving its devices, a run each: grid (default), loop, "
+        "threads; the exit status is 0 only if the target held for every one",
+    )
     args = p.parse_args(argv)
+    modes = [m.strip() for m in args.serving.split(",") if m.strip()]
+    for m in modes:
+        if m not in ("loop", "grid", "threads"):
+            p.error(f"--serving {m!r}: choose from loop, grid, threads")
+    if args.runs < 1:
+        p.error(f"--runs {args.runs}: give 1 or more")
+    if args.quick:
+        args.runs = 1
     duration = 6.0 if args.quick else args.duration
     c.sigterm_as_interrupt()
+    outs: list[dict[str, Any]] = []
     try:
-        out = run(duration, args.rate, args.warmup)
+        # the modes alternate run by run, so that each sees the machine's same moods
+        for k in range(args.runs):
+            for mode in modes:
+                c.log(f"run {k + 1} of {args.runs}, emulator serving {mode}")
+                outs.append(run(duration, args.rate, args.warmup, mode))
     except KeyboardInterrupt:
         c.log("interrupted; every process was stopped")
-        return 130
-    ok = render(out)
+        if not outs:
+            return 130
+    ok = True
+    for out in outs:
+        ok &= render(out)
+    if args.runs > 1:
+        ok = True  # the verdict is the pooled one
+        for mode in modes:
+            mine = [o for o in outs if o["serving"] == mode]
+            if mine:
+                ok &= render_pooled(mine)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
-    return 0 if ok else 1
+            json.dump(outs if len(outs) > 1 else outs[0], fh, indent=2)
+    return 0 if ok and len(outs) == args.runs * len(modes) else 1
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ Columns per row (N robots, serving mode):
 
 ``--serving`` runs each N with every listed way of serving the devices, side by side:
 ``loop`` (one thread serves every pty and steps the world, the default of
-``fleet emulate``) and ``threads`` (a thread per device and one for the world).
+``fleet emulate``), ``grid`` (that thread serving the ptys only at the world's steps) and
+``threads`` (a thread per device and one for the world).
 """
 
 from __future__ import annotations
@@ -263,7 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         "--settle", type=float, default=3.0, help="s after the start, before the window"
     )
     ap.add_argument(
-        "--serving", default="loop,threads", help="comma list of serving modes: loop, threads"
+        "--serving", default="loop,threads",
+        help="comma list of serving modes: loop, grid, threads",
     )
     ap.add_argument("--quick", action="store_true", help="8 and 16 robots, 5 s windows")
     ap.add_argument("--json", type=Path, help="write the rows here too")
@@ -273,8 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     window = 5.0 if args.quick else args.duration
     modes = [m.strip() for m in args.serving.split(",") if m.strip()]
     for m in modes:
-        if m not in ("loop", "threads"):
-            ap.error(f"--serving {m!r}: choose from loop, threads")
+        if m not in ("loop", "grid", "threads"):
+            ap.error(f"--serving {m!r}: choose from loop, grid, threads")
     rows: list[dict[str, Any]] = []
     try:
         for n in robots:
