@@ -129,6 +129,11 @@ def _kill_agent(run: FaultRun) -> Step:
 
 
 def _kill_recorder(run: FaultRun) -> Step:
+    # The agent restarted by the step before must be in the record before this kill:
+    # a killed recorder loses its last chunk (about 1 s), and had the new agent's
+    # States all been in it, its robot's record would end at its old run (seen once in
+    # CI: r4's last recorded State 3.56 s before the kill, its seq from the old run).
+    time.sleep(3.0)
     step = run.step("sigkill_recorder")
     step.injected, status = run.kill("record")
     step.data["exit_status"] = status

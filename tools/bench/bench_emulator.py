@@ -1,7 +1,7 @@
 """Benchmark: what ``fleet emulate`` costs per robot, and whether it keeps time, alone.
 
     python tools/bench/bench_emulator.py [--robots 8,16,32] [--rate 50] [--duration 15]
-        [--serving loop,threads] [--json OUT]
+        [--serving loop,grid,threads] [--json OUT]
     python tools/bench/bench_emulator.py --quick        # smoke run, < 60 s
 
 One ``fleet emulate`` process serves N robots (a motor board and a UWB tag each); this
