@@ -26,7 +26,7 @@ from rich.console import Console
 
 from fleet.config import parse_config
 from fleet.demo import run_demo
-from fleet.formation import read_truth
+from fleet.formation import MOVED_M, read_truth
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -204,6 +204,19 @@ def test_demo_agrees_with_fleet_sim(tmp_path: Path) -> None:
     for rid, robot in summary["per_robot"].items():
         print(rid, {k: robot[k] for k in ("safety_stops", "hold_reasons", "jitter_ms")})
     print("link ages (ms):", {f"{lk['from']}->{lk['to']}": lk["age_ms"] for lk in summary["links"]})
+    # Two more suspects (a second CI miss, 6.2 cm, showed none of the above): robots that
+    # set off at different moments (the model starts them together), and the emulated
+    # world falling behind real time.
+    run = tmp_path / "run"
+    traj = read_truth(run / "truth.jsonl", cfg.robot_ids)
+    moved = np.linalg.norm(traj.pos - traj.pos[0], axis=2) > MOVED_M
+    firsts = {rid: float(traj.t[np.argmax(moved[:, i])]) for i, rid in enumerate(cfg.robot_ids)}
+    t0 = min(firsts.values())
+    print("first motion (ms after the first robot's):",
+          {rid: round((t - t0) * 1e3, 1) for rid, t in firsts.items()})
+    emulate_log = (run / "logs" / "emulate.log").read_text().splitlines()
+    behind = [ln for ln in emulate_log if "behind" in ln]
+    print("emulated world behind:", behind or "never")
     assert summary["converged"] is True
     assert summary["model_diverged"] is False
     assert summary["model_rms_m"] is not None
