@@ -356,13 +356,20 @@ def state_of_sender(data: bytes | bytearray | memoryview, sender: str) -> State 
     find it (the key's parsing, the id's pattern, the fleet's ids) need not run on the
     Zenoh thread that has just woken up, where each line of Python is slow (the key check
     and the decode measured 26 and 34 us p50 there, 90 us the whole callback)."""
+    obj = _plain_map(data)
+    return None if obj is None else _state_fast(obj, sender)
+
+
+def _plain_map(data: bytes | bytearray | memoryview) -> dict[str, object] | None:
+    """``data`` unpacked, if it is a msgpack map of at most :data:`MAX_MESSAGE_BYTES`;
+    None for anything else (which :func:`_decode` then names)."""
     if len(data) > MAX_MESSAGE_BYTES:
         return None
     try:
         obj = msgpack.unpackb(data, raw=False, use_list=False)
     except Exception:
         return None
-    return _state_fast(obj, sender) if type(obj) is dict else None
+    return obj if type(obj) is dict else None
 
 
 def decode_state(data: bytes | bytearray | memoryview, known_ids: Set[str] | None = None) -> State:
@@ -371,17 +378,12 @@ def decode_state(data: bytes | bytearray | memoryview, known_ids: Set[str] | Non
     ``known_ids``: the fleet's robot ids; a State from any other id raises
     ``unknown_robot``. ``None`` accepts every well-formed id (for recorders).
     """
-    if len(data) <= MAX_MESSAGE_BYTES:
-        try:
-            obj = msgpack.unpackb(data, raw=False, use_list=False)
-        except Exception:
-            obj = None  # _decode below says why
-        if type(obj) is dict:
-            fast = _state_fast(obj)
-            if fast is not None:
-                if known_ids is not None and fast.id not in known_ids:
-                    raise WireError("state", Reason.UNKNOWN_ROBOT, "id", repr(fast.id))
-                return fast
+    obj = _plain_map(data)
+    fast = None if obj is None else _state_fast(obj)
+    if fast is not None:
+        if known_ids is not None and fast.id not in known_ids:
+            raise WireError("state", Reason.UNKNOWN_ROBOT, "id", repr(fast.id))
+        return fast
     m = _decode(data, _StateWire, "state")
     if known_ids is not None and m.id not in known_ids:
         raise WireError("state", Reason.UNKNOWN_ROBOT, "id", repr(m.id))

@@ -170,9 +170,6 @@ class DeviceLoop(ThreadRunner):
         try:
             waiter.register(self._wake_r, select.EPOLLIN)
             self._serve(ep, waiter)
-        except BaseException as exc:  # handed to stop(), the thread has no other outlet
-            _log.exception("device loop stopped by an error")
-            self._error = exc
         finally:
             ep.close()
             waiter.close()

@@ -611,12 +611,12 @@ def check_rate(rate_hz: float, speed: float) -> None:
 
 class ThreadRunner:
     """What runs on one daemon thread of its own: ``start()`` once, ``stop()`` sets the
-    stop event, joins the thread and re-raises whatever the thread recorded in
-    ``_error``, so a crash is not silently lost; a context manager. Subclasses give
+    stop event, joins the thread and re-raises whatever ``_run`` raised (logged when it
+    happened), so a crash is not silently lost; a context manager. Subclasses give
     ``_run`` and may hook ``_starting`` (before the thread), ``_wake`` (to cut a wait
     short) and ``_stopped`` (after the join)."""
 
-    _what = "thread"  # for the timeout's message
+    _what = "thread"  # for the log and the timeout's message
 
     def __init__(self, thread_name: str) -> None:
         self._thread_name = thread_name
@@ -634,7 +634,7 @@ class ThreadRunner:
         if self._thread is not None:
             raise RuntimeError(f"{type(self).__name__} already started")
         self._starting()
-        self._thread = threading.Thread(target=self._run, name=self._thread_name, daemon=True)
+        self._thread = threading.Thread(target=self._main, name=self._thread_name, daemon=True)
         self._thread.start()
         return self
 
@@ -650,6 +650,14 @@ class ThreadRunner:
         if self._error is not None:
             err, self._error = self._error, None
             raise err
+
+    def _main(self) -> None:
+        try:
+            self._run()
+        except BaseException as exc:  # handed to stop(), the thread has no other outlet
+            log = logging.getLogger(type(self).__module__)
+            log.exception("%s stopped by an error", self._what)
+            self._error = exc
 
     def _run(self) -> None:
         raise NotImplementedError
@@ -774,8 +782,4 @@ class WorldClock(ThreadRunner):
         self.ticks = 0
 
     def _run(self) -> None:
-        try:
-            self.ticks = run_realtime(self.world, self.rate_hz, self._stop, self.speed)
-        except BaseException as exc:  # handed to stop(), the thread has no other outlet
-            _log.exception("world clock stopped by an error")
-            self._error = exc
+        self.ticks = run_realtime(self.world, self.rate_hz, self._stop, self.speed)

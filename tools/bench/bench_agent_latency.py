@@ -74,6 +74,8 @@ from typing import Any
 import _agentbench_common as c
 import numpy as np
 
+from sim_hw.emulator import SERVING_MODES
+
 TARGET_RATIO = 1.5
 
 
@@ -298,18 +300,11 @@ def render_pooled(outs: list[dict[str, Any]]) -> bool:
             tap_all += tap
         raw_p, tap_p = c.percentiles(raw_all), c.percentiles(tap_all)
         ratio = _ratio(tap_p["p50"], raw_p["p50"])
-        own = [r["ratio_p50"] for out in outs for r in out["rows"] if r["direction"] == d]
+        rows = [r for out in outs for r in out["rows"] if r["direction"] == d]
+        own = [r["ratio_p50"] for r in rows]
         own_known = [x for x in own if x is not None]
         own_median = float(np.median(own_known)) if own_known else None
-        per_run = ", ".join(
-            c.fmt(r, 2)
-            for r in (
-                r2["ratio_p50_same_clock"]
-                for out in outs
-                for r2 in out["rows"]
-                if r2["direction"] == d
-            )
-        )
+        per_run = ", ".join(c.fmt(r["ratio_p50_same_clock"], 2) for r in rows)
         print(
             f"  {'raw zenoh ' + d:<26} {raw_p['n']:>6} {c.fmt(raw_p['p50']):>8} "
             f"{c.fmt(raw_p['p99']):>8}"
@@ -363,8 +358,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     modes = [m.strip() for m in args.serving.split(",") if m.strip()]
     for m in modes:
-        if m not in ("loop", "grid", "threads"):
-            p.error(f"--serving {m!r}: choose from loop, grid, threads")
+        if m not in SERVING_MODES:
+            p.error(f"--serving {m!r}: choose from {', '.join(SERVING_MODES)}")
     if args.runs < 1:
         p.error(f"--runs {args.runs}: give 1 or more")
     if args.quick:
@@ -382,15 +377,12 @@ def main(argv: list[str] | None = None) -> int:
         c.log("interrupted; every process was stopped")
         if not outs:
             return 130
-    ok = True
-    for out in outs:
-        ok &= render(out)
-    if args.runs > 1:
-        ok = True  # the verdict is the pooled one
-        for mode in modes:
-            mine = [o for o in outs if o["serving"] == mode]
-            if mine:
-                ok &= render_pooled(mine)
+    each = [render(out) for out in outs]  # every run's table, whatever the verdict
+    if args.runs == 1:
+        ok = all(each)
+    else:  # the verdict is the pooled one
+        pooled = [[o for o in outs if o["serving"] == mode] for mode in modes]
+        ok = all([render_pooled(mine) for mine in pooled if mine])
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w") as fh:

@@ -59,6 +59,7 @@ from firmware_iface.motor_messages import (
     encode_message,
 )
 from firmware_iface.uwb import encode_pos_get
+from sim_hw.emulator import SERVING_MODES
 
 WATCHDOG_MS = 300
 UWB_HZ = 10.0
@@ -275,8 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     window = 5.0 if args.quick else args.duration
     modes = [m.strip() for m in args.serving.split(",") if m.strip()]
     for m in modes:
-        if m not in ("loop", "grid", "threads"):
-            ap.error(f"--serving {m!r}: choose from loop, grid, threads")
+        if m not in SERVING_MODES:
+            ap.error(f"--serving {m!r}: choose from {', '.join(SERVING_MODES)}")
     rows: list[dict[str, Any]] = []
     try:
         for n in robots:
