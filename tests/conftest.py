@@ -1,6 +1,6 @@
 """Shared pytest options: the device tests can run against real boards.
 
-``pytest --motor-port DEV --uwb-port DEV tests/test_hw_targets.py`` runs the
+``pytest --motor-port DEV --uwb-port DEV tests/firmware_iface/test_hw_targets.py`` runs the
 protocol conformance tests against a lab's own motor board and UWB tag (any
 pyserial URL). Without the options the same tests run against the emulator.
 """
@@ -40,8 +40,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def physical_demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     """One ``fleet demo --out DIR --duration 15 --json`` on the embedded physical
     experiment, run as a user runs it (from a fresh working directory), shared by the
-    tests that read its summary and its files (tests/test_demo.py, its recording in
-    tests/test_recording_e2e.py): each run costs 17-21 s of the suite. The run's
+    tests that read its summary and its files (tests/ops/test_demo.py, its recording in
+    tests/recording/test_recording_e2e.py): each run costs 17-21 s of the suite. The run's
     directory and its parsed stdout; the tests only read them."""
     cwd = tmp_path_factory.mktemp("physical-demo")
     run_dir = cwd / "run"

@@ -12,7 +12,7 @@ noise_bound] instead). Each title gives the simulated outcome and the verdict of
 k1 = 1, the paper's printed bound (Theorem 1 or 2 at zeta = noise_bound), the exact
 uniform-delay margin (worst over the zeta range) and the boundary found by simulation
 alone (bisection on the delay, each point a converge / diverge verdict of
-``fleet.simulate``).
+``fleet.analysis.sim``).
 """
 
 from __future__ import annotations
@@ -23,12 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from fleet.analysis import analyze
+from fleet.analysis.analyze import analyze
+from fleet.analysis.sim import NoiseMode, NoiseSpec, SimProblem, noise_from_config, simulate
+from fleet.analysis.stability import char_system, exact_tau_max, paper_tau_max
+from fleet.analysis.topology import Topology
 from fleet.config import FleetConfig, Link, load_config
-from fleet.plotting import plot_run
-from fleet.simulate import NoiseMode, NoiseSpec, SimProblem, noise_from_config, simulate
-from fleet.stability import char_system, exact_tau_max, paper_tau_max
-from fleet.topology import Topology
+from fleet.report.plotting import plot_run
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,10 +1,10 @@
 """Print every number of docs/paper-reproduction.md, recomputed from the paper's own
-formulas (``fleet.stability.paper_tau_max``, ``lemma2``) and from the exact analysis.
+formulas (``fleet.analysis.stability.paper_tau_max``, ``lemma2``) and from the exact analysis.
 
     python tools/paper_numbers.py            # readable report
     python tools/paper_numbers.py --json     # the same numbers as JSON
 
-Takes about ten seconds. ``tests/test_paper_numbers.py`` pins the key values.
+Takes about ten seconds. ``tests/analysis/test_paper_numbers.py`` pins the key values.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from fleet import paper_check as pc
-from fleet.stability import exact_tau_max, lemma2, paper_tau_max
-from fleet.topology import Topology
+from fleet.analysis import paper_check as pc
+from fleet.analysis.stability import exact_tau_max, lemma2, paper_tau_max
+from fleet.analysis.topology import Topology
 
 EXP2_GROUPS = {"group1": (0.13, 0.12, 0.11, 0.10), "group2": (0.14, 0.141, 0.142, 0.143)}
 EXP1_GROUPS = {"group1": (0.21, 0.22), "group2": (0.23, 0.24)}

@@ -1,6 +1,6 @@
 """The fault-injection harness: a running emulated fleet, its faults, and what it left.
 
-Every fault test here runs against real parts: :class:`~fleet.launch.LocalFleet` (the
+Every fault test here runs against real parts: :class:`~fleet.ops.launch.LocalFleet` (the
 emulator with its control socket, the netem proxies, one ``fleet agent`` process per
 robot logging its ticks, ``fleet record``), real signals, real ptys, real MCAP files
 read back. A fleet run takes 27-38 s on a 2-core machine, so each test module runs
@@ -11,7 +11,7 @@ fixture never asserts: a fault that goes wrong must not hide the others.
 What is judged comes from four sources, each of which the fault cannot corrupt:
 
 * the agents' tick logs (``agents/<id>.mcap``, every control tick's inputs and
-  outputs, :mod:`fleet.agent_log`): when each robot held, why, and what the consensus
+  outputs, :mod:`fleet.recording.agent_log`): when each robot held, why, and what the consensus
   law computed (``u_law``);
 * the emulator's ground truth (``truth.jsonl``): where the robots really were, so
   "holds still" and "re-converged" are not the agents' own opinion;
@@ -45,18 +45,18 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fleet.bus import Bus, zenoh_config
-from fleet.config import FleetConfig, ZenohSection, load_config
-from fleet.formation import (
+from fleet.analysis.formation import (
     FORMATION_TOL_M,
     VELOCITY_TOL_MPS,
     Trajectories,
     formation_error,
     velocity_spread,
 )
-from fleet.launch import LocalFleet
-from fleet.mcap_read import McapScan
-from fleet.monitor import FleetMonitor
+from fleet.config import FleetConfig, ZenohSection, load_config
+from fleet.net.bus import Bus, zenoh_config
+from fleet.ops.launch import LocalFleet
+from fleet.ops.monitor import FleetMonitor
+from fleet.recording.mcap_read import McapScan
 from sim_hw.emulator_control import control as emulator_request
 from sim_hw.emulator_control import read_control_file as read_emulator_file
 from sim_hw.netem_control import control as netem_request
@@ -72,7 +72,7 @@ STILL_MPS = 0.01
 BRAKE_S = 0.4
 WATCHDOG_BRAKE_S = 0.7
 # Re-converged: the formation error and the velocity spread, each averaged over this
-# window of ground truth, under the demo's tolerances (fleet.formation).
+# window of ground truth, under the demo's tolerances (fleet.analysis.formation).
 CONVERGED_WINDOW_S = 1.0
 _LOG_LINE = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(\d{3}) (\w+) (.*)$")
 

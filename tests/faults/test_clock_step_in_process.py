@@ -23,11 +23,11 @@ import numpy as np
 import pytest
 from conftest import read_ticks, wait_for
 
-from fleet.agent import Agent
-from fleet.bus import isolated_config
+from fleet.analysis.formation import FORMATION_TOL_M, formation_error
 from fleet.config import FleetConfig, parse_config
-from fleet.formation import FORMATION_TOL_M, formation_error
-from fleet.launch import free_port
+from fleet.net.bus import isolated_config
+from fleet.ops.launch import free_port
+from fleet.runtime.agent import Agent
 from sim_hw.emulator import EmulatedRobot, FleetEmulator
 
 JUMPED = "r1"

@@ -109,7 +109,7 @@ def _analyse(run: FaultRun) -> dict[str, Any]:
 def _publish_offsets(run: FaultRun) -> dict[str, list[float]]:
     """Per robot, its recorded States' stamp minus their receive time, per agent run
     (median): the clock each run of its agent stamped with."""
-    from fleet.mcap_read import McapScan
+    from fleet.recording.mcap_read import McapScan
 
     out: dict[str, list[float]] = {}
     for path in run.recording_files():

@@ -1,4 +1,4 @@
-"""Worker of the agent benchmarks: one real :class:`fleet.agent.Agent`, as ``fleet agent``.
+"""Worker of the agent benchmarks: one real :class:`fleet.runtime.agent.Agent`, as ``fleet agent``.
 
     python tools/bench/_agentbench_agent.py --config F --robot ID --motor DEV --uwb DEV \
         --listen tcp/127.0.0.1:P [--connect tcp/127.0.0.1:Q ...] \
@@ -44,9 +44,9 @@ from typing import Any
 import zenoh
 from _worker_signals import worker_signals
 
-from fleet.agent import Agent
 from fleet.config import load_config
-from fleet.messages import State
+from fleet.net.messages import State
+from fleet.runtime.agent import Agent
 
 RAW_PREFIX = "agentbench/raw"
 RAW_PAYLOAD_BYTES = 76  # len(encode_state(...)) of a typical State
@@ -108,7 +108,7 @@ class RawPair:
 
 
 def _zconf(listen: str, connect: list[str]) -> zenoh.Config:
-    from fleet.bus import isolated_config
+    from fleet.net.bus import isolated_config
 
     return isolated_config([listen], connect)
 

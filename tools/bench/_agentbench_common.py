@@ -1,6 +1,6 @@
 """Shared pieces of ``bench_agent_latency.py`` and ``bench_agent_jitter.py``.
 
-Loopback Zenoh wiring (as tests/test_agent.py: every process listens on its own free
+Loopback Zenoh wiring (as tests/runtime/test_agent.py: every process listens on its own free
 port and connects to every process started before it; multicast and gossip scouting
 off), the temporary ``fleet.toml``, the emulator process, a process group that is always
 cleaned up (SIGTERM, then SIGKILL after a timeout), CPU accounting from ``/proc`` and an
@@ -28,7 +28,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from fleet.launch import free_port as free_port  # re-exported for the benchmarks
+from fleet.ops.launch import free_port as free_port  # re-exported for the benchmarks
 
 LOCALHOST = "127.0.0.1"
 HERE = Path(__file__).resolve().parent
@@ -472,11 +472,11 @@ def cpu_between(a: CpuMark, b: CpuMark) -> dict[str, Any]:
 
 
 class DiagObserver:
-    """A tool session (``fleet.bus.Bus`` without a robot id) on its own port, connected
+    """A tool session (``fleet.net.bus.Bus`` without a robot id) on its own port, connected
     to every agent, keeping each robot's latest diag (and every diag, for series)."""
 
     def __init__(self, prefix: str, connect: Sequence[str]) -> None:
-        from fleet.bus import Bus, isolated_config
+        from fleet.net.bus import Bus, isolated_config
 
         self._lock = threading.Lock()
         self.latest: dict[str, dict[str, Any]] = {}

@@ -6,7 +6,7 @@
 Opens a Zenoh peer listening on ENDPOINT (the recorder connects to it), waits for
 ``--start-at``, then publishes, every millisecond, the States that are due (robot k's
 i-th State at ``start + i/R + k/(N R)``: staggered, as agents' ticks are), real
-``fleet.messages`` encodings with increasing seq. Prints one JSON line at the end:
+``fleet.net.messages`` encodings with increasing seq. Prints one JSON line at the end:
 ``{"sent": n, "late_ms_p99": ..., "cpu_s": ...}`` (how far behind the schedule the
 sends ran, so that a load the generator itself could not make is seen as such).
 """
@@ -21,8 +21,8 @@ import time
 import numpy as np
 import zenoh
 
-from fleet.bus import isolated_config
-from fleet.messages import State, encode_state
+from fleet.net.bus import isolated_config
+from fleet.net.messages import State, encode_state
 
 
 def main() -> None:

@@ -7,7 +7,7 @@
 Per configuration (N robots, rate):
 
 * ``agents``: one ``fleet emulate`` process serving N emulated robots, and N worker
-  processes (tools/bench/_agentbench_agent.py: a real ``fleet.agent.Agent`` run as
+  processes (tools/bench/_agentbench_agent.py: a real ``fleet.runtime.agent.Agent`` run as
   ``fleet agent`` runs it) on loopback Zenoh, each listening on its own free port and
   connected to every agent started before it, multicast and gossip scouting off. The
   fleet.toml puts the robots on a circle around the room's centre (two concentric
@@ -29,7 +29,7 @@ Measurement window: once every process is up (and, for agents, has published a
 diag), ``--settle`` s later, SIGUSR1 clears every process's period record and
 overrun count, so the start-up of the others is left out; the window is ``--duration``
 s (agents: up to the next diag message). jitter = |period - 1/rate| where period is
-the time between the starts of consecutive control steps, as in ``fleet.diag``.
+the time between the starts of consecutive control steps, as in ``fleet.net.diag``.
 
 Columns (over the N processes): ``p50`` median of their p50 jitter; ``p99 med`` and
 ``p99 max`` the median and the max of their p99 jitter; ``max`` the largest single
@@ -589,7 +589,7 @@ def main(argv: list[str] | None = None) -> int:
         help="agents per worker process (comma list; 1: one process per agent, as the "
         "demo runs them; K > 1: tools/bench/_agentbench_multi.py, K agents on threads, "
         "each with its own Zenoh session; Ks: the K sharing one session; Kt: the K loops "
-        "on one thread, one after another each period, fleet.agent.run_together)",
+        "on one thread, one after another each period, fleet.runtime.agent.run_together)",
     )
     _row_list(p, "--rt-priority", _ints, 0, "P,...",
               "the agents' loop threads' SCHED_FIFO priority (fleet agent --rt-priority; "
@@ -617,7 +617,7 @@ def main(argv: list[str] | None = None) -> int:
               "hardware is never late for the agents")
     _row_list(p, "--overrun", _overrun_rules, "grid", "grid,restart",
               "K > 1 rows: after a missed deadline the loop keeps its grid (grid, "
-              "fleet.agent.next_deadline) or restarts it where the step ended (restart, "
+              "fleet.runtime.agent.next_deadline) or restarts it where the step ended (restart, "
               "the rule before 2026-12-15)")
     _row_list(p, "--emulator-shards", _ints, 1, "K,...",
               "the robots' boards and tags served by K fleet emulate processes, a block "

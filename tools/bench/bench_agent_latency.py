@@ -6,7 +6,7 @@
 
 Setup, all on loopback in one run: one ``fleet emulate`` process serving two emulated
 robots (r1, r2, linked both ways, already in formation), and two worker processes
-(tools/bench/_agentbench_agent.py), each running one real ``fleet.agent.Agent`` on its
+(tools/bench/_agentbench_agent.py), each running one real ``fleet.runtime.agent.Agent`` on its
 robot's emulated board and tag exactly as ``fleet agent`` does, *and*, in the same
 process, a plain zenoh-python publisher/subscriber pair on its own session and key
 (``agentbench/raw/<id>``) publishing at the same rate a payload as long as an encoded

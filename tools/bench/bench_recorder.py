@@ -31,7 +31,7 @@ from typing import Any
 
 from mcap.reader import make_reader
 
-from fleet.launch import free_port
+from fleet.ops.launch import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "fleet" / "examples" / "paper_physical.toml"

@@ -1,4 +1,4 @@
-"""Benchmark: how closely ``fleet.replay`` keeps a recording's timing when sped up.
+"""Benchmark: how closely ``fleet.recording.replay`` keeps a recording's timing when sped up.
 
     python tools/bench/bench_replay.py [--duration 15] [--rate 10] [--cases 4x50,16x100]
     python tools/bench/bench_replay.py --quick        # 4 s recordings, < 1 min
@@ -8,10 +8,10 @@ Per case ``NxHZ`` (N robots at HZ):
 1. record: one publisher session (a declared publisher per key) puts every robot's
    State at HZ, tick phases staggered over the period as the demo's agents are
    (DESIGN.md pitfalls), its pose every HZ/10 ticks and a diag once a second, for
-   ``--duration`` s; the real :class:`fleet.recorder.Recorder`, connected to it, writes
+   ``--duration`` s; the real :class:`fleet.recording.recorder.Recorder`, connected to it, writes
    the MCAP file (its drops are printed).
 2. replay: a subscriber *process* (this script with ``--subscriber``) listens on a free
-   port and takes every sample; :class:`fleet.replay.Replayer`, in this process,
+   port and takes every sample; :class:`fleet.recording.replay.Replayer`, in this process,
    connects to it and replays the file at ``--rate``.
 3. report, from the replayer: its own lateness per put (put time minus due time), p50,
    p99 and max; from the subscriber: the messages received, and the spacing error of
@@ -45,12 +45,12 @@ import msgpack
 import numpy as np
 import zenoh
 
-from fleet.bus import isolated_config
-from fleet.formation import ring_config
-from fleet.launch import free_port
-from fleet.messages import State, diag_key, encode_state, pose_key, state_key
-from fleet.recorder import Recorder
-from fleet.replay import Replayer, ReplayStats
+from fleet.analysis.formation import ring_config
+from fleet.net.bus import isolated_config
+from fleet.net.messages import State, diag_key, encode_state, pose_key, state_key
+from fleet.ops.launch import free_port
+from fleet.recording.recorder import Recorder
+from fleet.recording.replay import Replayer, ReplayStats
 
 TARGET_P99_MS = 2.0
 TARGET_CASE = (4, 50.0)

@@ -1,4 +1,4 @@
-"""Benchmark ``fleet.simulate`` against jitcdde and ddeint on the fleet's delay model.
+"""Benchmark ``fleet.analysis.sim`` against jitcdde and ddeint on the fleet's delay model.
 
 The model (paper eq. 14, matched self-delay), per axis::
 
@@ -37,10 +37,10 @@ FloatArray = NDArray[np.float64]
 
 ACCURACY_TARGET_M = 1e-5  # max position error a competitor should reach
 OUT_DT = 0.02  # output spacing (s) shared by every method
-# fleet.simulate step ladder, loosest first: like jitcdde's tolerance, the step is the
+# fleet.analysis.sim step ladder, loosest first: like jitcdde's tolerance, the step is the
 # loosest that meets ACCURACY_TARGET_M (what a user who asks for that accuracy runs)
 FLEET_DTS = (1e-2, 5e-3, 2e-3, 1e-3, 5e-4)
-FLEET_REF_DT = 1.25e-4  # fleet.simulate reference step
+FLEET_REF_DT = 1.25e-4  # fleet.analysis.sim reference step
 JIT_REF_TOL = 1e-11  # jitcdde reference: atol = rtol
 JIT_REF_MAX_STEP = 0.01
 JIT_TOLS = (1e-5, 1e-6, 1e-7, 1e-8, 1e-9)  # calibration ladder, loosest first
@@ -172,7 +172,7 @@ class Row:
     integrate_s: float | None
     total_s: float | None
     max_err_m: float | None
-    ratio: float | None = None  # total_s / fleet.simulate total_s
+    ratio: float | None = None  # total_s / fleet.analysis.sim total_s
     note: str = ""
     extrapolated: bool = False
     details: dict[str, Any] = field(default_factory=dict)
@@ -202,7 +202,7 @@ def best_of(fn: Callable[[], Any], repeats: int, cheap_s: float = 5.0) -> tuple[
 def pos_error(pos: FloatArray, ref_x: FloatArray) -> float:
     """Max over output times and robots of |p - p_ref| (ref has y = 0).
 
-    ``pos`` is (T, n) for 1-D methods or (T, n, 2) for fleet.simulate.
+    ``pos`` is (T, n) for 1-D methods or (T, n, 2) for fleet.analysis.sim.
     """
     if pos.ndim == 3:
         ex = pos[..., 0] - ref_x
@@ -210,12 +210,12 @@ def pos_error(pos: FloatArray, ref_x: FloatArray) -> float:
     return float(np.abs(pos - ref_x).max())
 
 
-# --------------------------------------------------------------------------- fleet.simulate
+# --------------------------------------------------------------------------- fleet.analysis.sim
 
 
 def fleet_import_error() -> str | None:
     try:
-        from fleet.simulate import NoiseSpec, SimProblem, simulate  # noqa: F401
+        from fleet.analysis.sim import NoiseSpec, SimProblem, simulate  # noqa: F401
     except Exception as exc:
         return f"{type(exc).__name__}: {exc}"
     return None
@@ -223,7 +223,7 @@ def fleet_import_error() -> str | None:
 
 def run_fleet(case: Case, dt: float, n_out: int) -> tuple[FloatArray, FloatArray]:
     """Build the problem and simulate; returns ``(t (T,), positions (T, n, 2))``."""
-    from fleet.simulate import NoiseSpec, SimProblem, simulate
+    from fleet.analysis.sim import NoiseSpec, SimProblem, simulate
 
     n = case.n
     x0 = np.zeros((n, 2))
@@ -398,7 +398,7 @@ def bench_case(case: Case, args: argparse.Namespace, fleet_err: str | None) -> l
     times = np.linspace(0.0, case.duration, n_out)
     log(f"== case {case.key}: {case.title} (n={case.n}, {n_out} outputs)")
 
-    # ---- fleet.simulate runs (memoised per step); the loosest step defines the output grid
+    # ---- fleet.analysis.sim runs (memoised per step); the loosest step defines the output grid
     fleet_runs: dict[float, tuple[FloatArray, float, list[float]]] = {}
 
     def fleet_at(dt: float) -> tuple[FloatArray, float, list[float]]:
@@ -411,7 +411,7 @@ def bench_case(case: Case, args: argparse.Namespace, fleet_err: str | None) -> l
     if fleet_err is None:
         t_f, _ = run_fleet(case, args.fleet_dt[0], n_out)
         if t_f.shape != times.shape or not np.allclose(t_f, times, rtol=0.0, atol=1e-9):
-            log(f"   fleet.simulate output grid differs from linspace; using its t ({t_f.shape})")
+            log(f"   fleet sim output grid differs from linspace; using its t ({t_f.shape})")
             times = t_f
 
     # ---- jitcdde: compile once (timed), reference at tight tolerance
@@ -470,16 +470,16 @@ def bench_case(case: Case, args: argparse.Namespace, fleet_err: str | None) -> l
         "fleet": f"ref: fleet dt {FLEET_REF_DT:g}",
     }.get(ref_name, "no ref")
 
-    # ---- fleet.simulate rows: the step ladder, loosest first, up to the first that
+    # ---- fleet.analysis.sim rows: the step ladder, loosest first, up to the first that
     # meets the accuracy target (the headline)
     if fleet_err is not None:
-        rows.append(Row(case.key, "fleet.simulate", None, None, None, None, note=fleet_err))
+        rows.append(Row(case.key, "fleet.analysis.sim", None, None, None, None, note=fleet_err))
     else:
         headline: Row | None = None
         for dt in args.fleet_dt:
             x_f, s, timings = fleet_at(dt)
             err = pos_error(x_f, ref) if ref is not None else None
-            row = Row(case.key, f"fleet.simulate dt={dt:g}", 0.0, s, s, err)
+            row = Row(case.key, f"fleet.analysis.sim dt={dt:g}", 0.0, s, s, err)
             row.details["timings"] = timings
             row.details["dt"] = dt
             rows.append(row)
@@ -673,7 +673,7 @@ def check_targets(rows: list[Row], cases: dict[str, Case]) -> list[dict[str, Any
             out.append(
                 {
                     "case": key,
-                    "target": f"fleet.simulate max error <= {ACCURACY_TARGET_M:g} m (m)",
+                    "target": f"fleet.analysis.sim max error <= {ACCURACY_TARGET_M:g} m (m)",
                     "value": fl.max_err_m,
                     "met": fl.max_err_m <= ACCURACY_TARGET_M,
                 }
@@ -695,7 +695,7 @@ def print_table(rows: list[Row], targets: list[dict[str, Any]]) -> None:
             f"{fmt(r.integrate_s, '12.3f')} {mark}{fmt(r.total_s, '9.3f')} "
             f"{fmt(r.max_err_m, '10.2e')} {fmt(r.ratio, '8.1f')}{'x' if r.ratio else ' '}  {r.note}"
         )
-    print("ratio = total s / fleet.simulate headline total s (higher = fleet.simulate faster);")
+    print("ratio = total s / fleet sim headline total s (higher = fleet sim faster);")
     print("~ = extrapolated, not measured.")
     if targets:
         print()
@@ -756,7 +756,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--methods",
         default="fleet,jitcdde,ddeint",
-        help="comma list of competitors (fleet.simulate always runs if importable)",
+        help="comma list of competitors (fleet.analysis.sim always runs if importable)",
     )
     p.add_argument("--repeats", type=int, default=3, help="best of k for runs under 5 s")
     p.add_argument("--out-dt", type=float, default=OUT_DT, help="output spacing, s")
@@ -764,13 +764,13 @@ def main(argv: list[str] | None = None) -> int:
         "--fleet-dt",
         type=dt_ladder,
         default=FLEET_DTS,
-        help="fleet.simulate steps to try, loosest first, comma list (default %(default)s)",
+        help="fleet.analysis.sim steps to try, loosest first, comma list (default %(default)s)",
     )
     p.add_argument(
         "--fleet-ref",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="also compute the fleet.simulate dt/8 reference (for the cross-check)",
+        help="also compute the fleet.analysis.sim dt/8 reference (for the cross-check)",
     )
     p.add_argument("--jit-max-n", type=int, default=1000, help="skip jitcdde above this n")
     p.add_argument(
@@ -799,9 +799,9 @@ def main(argv: list[str] | None = None) -> int:
     warm_up(args.methods)
     fleet_err = fleet_import_error()
     if fleet_err is not None:
-        log(f"fleet.simulate unavailable ({fleet_err}); running the others only")
+        log(f"fleet.analysis.sim unavailable ({fleet_err}); running the others only")
 
-    env = environment()  # before the runs: the fleet/simulate.py that was imported
+    env = environment()  # before the runs: the fleet/analysis/sim/__init__.py that was imported
     t_start = time.perf_counter()
     rows: list[Row] = []
     for case in cases.values():
@@ -811,7 +811,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print_table(rows, targets)
     wall = time.perf_counter() - t_start
-    print(f"\nwall time {wall:.1f} s; fleet/simulate.py {env['fleet_simulate']}")
+    print(f"\nwall time {wall:.1f} s; fleet/analysis/sim/__init__.py {env['fleet_simulate']}")
     if args.json:
         payload = {
             "environment": env,

@@ -6,12 +6,12 @@ the agents' control loops.
     python tools/bench/bench_survey.py --quick        # 4 robots, short windows
 
 Per fleet size N: one ``fleet emulate`` process and N agent workers
-(tools/bench/_agentbench_agent.py: a real ``fleet.agent.Agent``, as in
+(tools/bench/_agentbench_agent.py: a real ``fleet.runtime.agent.Agent``, as in
 bench_agent_jitter.py) on loopback Zenoh, a ring of links both ways (2N directed links),
 control at ``--rate``. An operator session connected to every agent asks for the
-surveys exactly as ``fleet ping`` does (:func:`fleet.survey.request_surveys`:
+surveys exactly as ``fleet ping`` does (:func:`fleet.net.survey.request_surveys`:
 ``--samples`` pings per link at ``fleet ping``'s default pacing, 25 pings/s per link but
-at most 200/s for the fleet (:func:`fleet.survey.paced_rate`: 25/s for 4 robots, 6.25/s
+at most 200/s for the fleet (:func:`fleet.net.survey.paced_rate`: 25/s for 4 robots, 6.25/s
 for 16), 0.2 s of warm-up, every agent at once).
 
 Two windows of ``--duration`` s, one after the other, each opened by SIGUSR1 (which
@@ -64,7 +64,7 @@ def run(
     n: int, rate: float, samples: int, duration_s: float, settle_s: float, arming: str
 ) -> dict[str, Any]:
     from fleet.config import load_config
-    from fleet.survey import SurveyRequest, paced_rate, request_surveys
+    from fleet.net.survey import SurveyRequest, paced_rate, request_surveys
 
     workdir = c.make_workdir(f"surveybench-{n}-")
     name = f"survbench{os.getpid()}n{n}"

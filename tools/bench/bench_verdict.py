@@ -5,7 +5,7 @@
 A directed ring of N robots plus N/2 random extra links (seeded), each link's delay
 drawn from ``classes`` values between 20 and 80 ms, k2 = 1.4, zeta in [1, 2], and
 k1 = min(1, half of Lemma 2's limit) so that every fleet is stable without delay.
-It times :func:`fleet.stability.delay_verdict` (stable, rightmost root worst over zeta,
+It times :func:`fleet.analysis.stability.delay_verdict` (stable, rightmost root worst over zeta,
 delay_scale_margin), counts the collocation spectra it needed, and, as an accuracy
 check, compares its margin with a plain bisection on full spectra at the worst zeta.
 Target: 50 robots, 4 delay classes, under 5 s on the 2-core CI machine.
@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from fleet.stability import _Ray, delay_verdict, lemma2
-from fleet.topology import Topology
+from fleet.analysis.stability import _Ray, delay_verdict, lemma2
+from fleet.analysis.topology import Topology
 
 
 def fleet_graph(n: int, classes: int, seed: int) -> Topology:

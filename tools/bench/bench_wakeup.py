@@ -17,7 +17,7 @@ wakes for, and that decides how many agents one computer emulates
   (31 keys put one after the other at 10 Hz, the poses of a 32-robot fleet: Zenoh
   batches them, one wake-up per burst) and 50 a second one at a time (a neighbour's
   States: a wake-up each); and three ways: a callback on Zenoh's thread
-  (``indirect=False``, as ``fleet.bus`` declares them), zenoh-python's default
+  (``indirect=False``, as ``fleet.net.bus`` declares them), zenoh-python's default
   callback (its own Python thread), and a ring drained by a 50 Hz loop
   (``Bus.poll_states``). The subscriber's loop runs at 50 Hz in all of them; ``idle``
   is that loop with nothing published, so the rows minus it are the messages' cost.
@@ -68,8 +68,8 @@ def child_sleep(rate_hz: float, duration_s: float) -> dict[str, Any]:
 def child_publish(port: int, keys: int, rate_hz: float, duration_s: float) -> None:
     import zenoh
 
-    from fleet.bus import isolated_config
-    from fleet.messages import State, encode_state
+    from fleet.net.bus import isolated_config
+    from fleet.net.messages import State, encode_state
 
     session = zenoh.open(isolated_config([c.endpoint(port)], []))
     pubs = [session.declare_publisher(f"wakebench/r{i + 1}/pose") for i in range(keys)]
@@ -86,8 +86,8 @@ def child_publish(port: int, keys: int, rate_hz: float, duration_s: float) -> No
 def child_receive(port: int, mode: str, keys: int, duration_s: float) -> dict[str, Any]:
     import zenoh
 
-    from fleet.bus import isolated_config
-    from fleet.messages import decode_state
+    from fleet.net.bus import isolated_config
+    from fleet.net.messages import decode_state
 
     session = zenoh.open(isolated_config([], [c.endpoint(port)]))
     lock = threading.Lock()

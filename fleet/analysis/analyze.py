@@ -1,0 +1,112 @@
+"""`fleet analyze`: everything the math says about one fleet.toml, as one report.
+
+The report is a plain dict shaped as DESIGN.md's ``--json`` contract (more keys may
+be added, the listed ones never change meaning); :mod:`fleet.cli` prints it as JSON
+or renders it with rich.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from fleet.analysis.stability import (
+    SCALE_CAP,
+    UniformMargin,
+    delay_scale_margin,
+    delay_verdict,
+    exact_tau_max,
+    lemma2,
+    paper_tau_max,
+)
+from fleet.analysis.topology import Topology
+from fleet.config import FleetConfig
+
+
+def finite_or_none(x: float | None) -> float | None:
+    """JSON has no infinity: an unbounded margin is reported as null."""
+    if x is None or not math.isfinite(x):
+        return None
+    return float(x)
+
+
+def analyze(cfg: FleetConfig, topo: Topology | None = None) -> dict[str, Any]:
+    """The analysis report of DESIGN.md (``fleet analyze --json``)."""
+    topo = topo or Topology.from_config(cfg)
+    k1, k2 = cfg.gains.k1, cfg.gains.k2
+    z_lo, z_hi = cfg.fleet.noise_floor, cfg.fleet.noise_bound
+    eigs = topo.eigenvalues()
+    spanning = topo.has_spanning_tree()
+    link_delays = [float(topo.delays[i, j]) for i, j in topo.links]
+    report: dict[str, Any] = {
+        "robots": list(topo.ids),
+        "links": len(link_delays),
+        "directed": topo.directed,
+        "connected": topo.is_connected(),
+        "eigenvalues": [[float(x.real), float(x.imag)] for x in eigs],
+        "spanning_tree": spanning,
+        "gains": {"k1": k1, "k2": k2},
+        "zeta_range": [z_lo, z_hi],
+        "self_delay": cfg.fleet.self_delay,
+        "max_delay": max(link_delays, default=0.0),
+        "k0": None,
+        "k0_paper": None,
+        "k1_limit": None,
+        "k1_limit_paper": None,
+        "gains_ok": False,
+        "paper_tau_max": None,
+        "exact_tau_max": None,
+        "exact_tau_max_zeta": None,
+        "critical_eigenvalue": None,
+        "paper_verdict": None,
+        "delays": {"stable": None, "rightmost_real": None, "delay_scale_margin": None},
+    }
+    if not spanning:
+        report["reason"] = (
+            "no robot's state reaches every other robot along the links (no spanning tree):"
+            " the fleet splits into groups that never agree; add links"
+        )
+        return report
+    l2 = lemma2(eigs, k1, k2, z_lo)
+    paper_tau = paper_tau_max(eigs, topo.directed, k1, k2, z_hi)
+    um = exact_tau_max(eigs, k1, k2, z_lo, z_hi)
+    if cfg.fleet.self_delay == "none" and topo.n >= 2:
+        # The closed form is for eq. (14), where the own state is delayed too. With a
+        # fresh own state the equation does not split per eigenvalue: the uniform
+        # margin is the scale margin of "every delay = 1 s".
+        tau, zeta, w = delay_scale_margin(topo.with_delays(1.0), k1, k2, z_lo, z_hi, "none")
+        um = UniformMargin(tau, zeta, um.eigenvalue, w)
+    report.update(
+        k0=l2.k0,
+        k0_paper=l2.k0_paper,
+        k1_limit=l2.k1_limit,
+        k1_limit_paper=l2.k1_limit_paper,
+        gains_ok=l2.gains_ok,
+        paper_tau_max=finite_or_none(paper_tau),
+        exact_tau_max=finite_or_none(um.tau),
+        exact_tau_max_zeta=um.zeta,
+        critical_eigenvalue=[um.eigenvalue.real, um.eigenvalue.imag],
+        # What the paper would conclude: every delay below its tau_max.
+        paper_verdict=bool(max(link_delays, default=0.0) < paper_tau),
+    )
+    if topo.n >= 2:
+        v = delay_verdict(topo, k1, k2, z_lo, z_hi, cfg.fleet.self_delay)
+        report["delays"] = {
+            "stable": v.stable,
+            "rightmost_real": v.rightmost_real,
+            "rightmost_imag": v.rightmost_imag,
+            "worst_zeta": v.zeta,
+            # Past SCALE_CAP the search stops: the margin is then a lower bound.
+            "delay_scale_margin": min(v.delay_scale_margin, SCALE_CAP),
+            "capped": not math.isfinite(v.delay_scale_margin),
+            "margin_zeta": v.margin_zeta,
+            "margin_frequency": v.margin_frequency,
+        }
+        report["paper_agrees"] = report["paper_verdict"] == v.stable
+    else:
+        report["delays"] = {"stable": True, "rightmost_real": None, "delay_scale_margin": None}
+    return report
+
+
+def configured_delays_stable(report: dict[str, Any]) -> bool:
+    return bool(report["spanning_tree"] and report["delays"]["stable"])

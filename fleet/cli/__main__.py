@@ -1,0 +1,7 @@
+"""``python -m fleet.cli``: the ``fleet`` command, as the launcher starts its children."""
+
+import sys
+
+from fleet.cli import main
+
+sys.exit(main())

@@ -1,0 +1,525 @@
+"""``fleet demo``: a whole fleet on emulated hardware, watched live, summed up, drawn.
+
+:func:`run_demo` starts a :class:`~fleet.ops.launch.LocalFleet` (emulator, netem proxies
+with the config's link delays, one ``fleet agent`` process per robot), joins its Zenoh
+network as an observer (a session that publishes nothing), waits for every agent's
+liveliness token, writes ``endpoints.json``, then runs for ``duration_s`` showing each
+robot's estimated position, hold state and link ages. At the end (or on Ctrl-C) it
+stops every process and judges the run on the emulator's ground truth
+(:mod:`fleet.analysis.formation`), writes ``summary.json`` and ``plot.png`` into the run
+directory and returns the summary (DESIGN.md "demo" keys, and more). By default the run
+is recorded: ``fleet record`` into ``run.mcap``, each agent's ticks into
+``agents/<id>.mcap``, both named in the summary.
+
+The model check: the same config is simulated (:mod:`fleet.analysis.sim`, the digital
+controller at ``rate_hz``, zeta = 1) from the robots' true positions when they started
+to move, with each link's delay set to the age the agents' controllers actually saw
+(their diag, mean over the run); ``model_rms_m`` is the RMS distance between the true and
+the simulated positions over the run. The agents' speed and acceleration limits
+([safety]) are not in the model: where they bind, the two part.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
+
+from fleet.analysis.formation import (
+    FORMATION_TOL_M,
+    VELOCITY_TOL_MPS,
+    Trajectories,
+    formation_error,
+    read_truth,
+    summarize,
+    velocity_spread,
+)
+from fleet.config import FleetConfig
+from fleet.errors import FleetError
+from fleet.net.bus import Bus, isolated_config
+from fleet.net.messages import State
+from fleet.ops.launch import STOP_TIMEOUT_S, LocalFleet
+
+__all__ = ["DemoObserver", "run_demo", "simulate_like"]
+
+_ALIVE_TIMEOUT_S = 60.0
+_REFRESH_S = 0.25
+_LOG_EVERY_S = 5.0
+
+
+class DemoObserver:
+    """What the demo sees on the bus: latest State and diag per robot, link ages."""
+
+    def __init__(self, cfg: FleetConfig) -> None:
+        self.cfg = cfg
+        self._lock = threading.Lock()
+        self.states: dict[str, State] = {}
+        self.diags: dict[str, dict[str, Any]] = {}
+        # (from, to) -> every diag's mean age (ms) and transport latency p50 (ms)
+        self.ages: dict[tuple[str, str], list[float]] = {}
+        self.latencies: dict[tuple[str, str], list[float]] = {}
+        self.offsets: dict[tuple[str, str], float] = {}  # latest estimate, ms
+
+    def on_state(self, state: State) -> None:
+        with self._lock:
+            self.states[state.id] = state
+
+    def on_diag(self, robot_id: str, diag: dict[str, Any]) -> None:
+        with self._lock:
+            self.diags[robot_id] = diag
+            neighbours = diag.get("neighbours")
+            if not isinstance(neighbours, dict):
+                return
+            for j, nb in neighbours.items():
+                if not isinstance(nb, dict):
+                    continue
+                age = nb.get("age_ms")
+                if isinstance(age, int | float) and math.isfinite(age):
+                    self.ages.setdefault((j, robot_id), []).append(float(age))
+                lat = nb.get("latency_ms")
+                p50 = lat.get("p50") if isinstance(lat, dict) else None
+                if isinstance(p50, int | float) and math.isfinite(p50):
+                    self.latencies.setdefault((j, robot_id), []).append(float(p50))
+                offset = nb.get("offset_ms")
+                if isinstance(offset, int | float) and math.isfinite(offset):
+                    self.offsets[(j, robot_id)] = float(offset)
+
+    def snapshot(self) -> tuple[dict[str, State], dict[str, dict[str, Any]]]:
+        with self._lock:
+            return dict(self.states), dict(self.diags)
+
+    def link_report(self) -> list[dict[str, Any]]:
+        """Per configured link: its delay, and the age and latency the agents measured."""
+        with self._lock:
+            out = []
+            for d in self.cfg.directed_links():
+                ages = self.ages.get((d.source, d.target), [])
+                lats = self.latencies.get((d.source, d.target), [])
+                out.append(
+                    {
+                        "from": d.source,
+                        "to": d.target,
+                        "delay_s": d.delay,
+                        "age_ms": round(float(np.mean(ages)), 3) if ages else None,
+                        "latency_ms": round(float(np.median(lats)), 3) if lats else None,
+                        # the receiver's estimate of the sender's clock minus its own
+                        "clock_offset_ms": _round(self.offsets.get((d.source, d.target)), 3),
+                    }
+                )
+            return out
+
+
+def _live_view(
+    cfg: FleetConfig, obs: DemoObserver, elapsed: float, duration: float
+) -> Group:
+    states, diags = obs.snapshot()
+    t = Table(expand=False)
+    for col in ("robot", "state", "x (m)", "y (m)", "vx (m/s)", "vy (m/s)", "link ages (ms)"):
+        t.add_column(col, justify="right" if "(" in col else "left")
+    ids = cfg.robot_ids
+    for rid in ids:
+        s, d = states.get(rid), diags.get(rid, {})
+        safety = d.get("safety", {}) if isinstance(d.get("safety"), dict) else {}
+        if not d:
+            what = Text("starting", style="dim")
+        elif safety.get("driving"):
+            what = Text("driving", style="green")
+        else:
+            what = Text(f"hold: {safety.get('reason', '?')}", style="yellow")
+        ages = []
+        nbs = d.get("neighbours", {}) if isinstance(d.get("neighbours"), dict) else {}
+        for j, nb in nbs.items():
+            age = nb.get("age_ms") if isinstance(nb, dict) else None
+            ages.append(f"{j}:{age:.0f}" if isinstance(age, int | float) else f"{j}:-")
+        row = [f"{v:.3f}" for v in (*s.pos, *s.vel)] if s else ["-"] * 4
+        t.add_row(rid, what, *row, " ".join(ages))
+    head = Text(f"fleet demo: {elapsed:5.1f} / {duration:g} s", style="bold")
+    if len(states) == len(ids):
+        pos = np.array([[states[r].pos for r in ids]])
+        vel = np.array([[states[r].vel for r in ids]])
+        offsets = np.array([r.offset for r in cfg.robots])
+        err = float(formation_error(pos, offsets)[0])
+        spread = float(velocity_spread(vel)[0])
+        ok = err < FORMATION_TOL_M and spread < VELOCITY_TOL_MPS
+        head.append(
+            f"   formation error {err * 100:5.1f} cm   velocity spread {spread * 100:4.1f} cm/s"
+            " (estimates)",
+            style="green" if ok else "",
+        )
+    return Group(head, t)
+
+
+def simulate_like(
+    cfg: FleetConfig, traj: Trajectories, delays: dict[tuple[str, str], float]
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The model run of the module doc: ``(t, pos)`` on the truth's time grid from the
+    first motion, or None when nothing moved."""
+    from fleet.analysis.sim import SimProblem, simulate
+
+    start = traj.start_time()
+    if start is None:
+        return None
+    k0 = int(np.searchsorted(traj.t, start))
+    k0 = max(0, k0 - 1)  # the last sample at rest
+    t = traj.t[k0:] - traj.t[k0]
+    if t.size < 2 or t[-1] <= 0:
+        return None
+    problem = SimProblem.from_config(cfg)
+    index = cfg.index
+    d = problem.delays.copy()
+    for (src, dst), tau in delays.items():
+        d[index[dst], index[src]] = tau
+    problem = dataclasses.replace(
+        problem, x0=traj.pos[k0].copy(), v0=traj.vel[k0].copy(), delays=d
+    )
+    result = simulate(
+        problem, duration=float(t[-1]), sampled_rate_hz=cfg.fleet.rate_hz, output_dt=0.01
+    )
+    sim_t = result.t
+    pos = np.stack(
+        [
+            np.stack([np.interp(t, sim_t, result.x[0, :, i, a]) for a in (0, 1)], axis=-1)
+            for i in range(len(cfg.robots))
+        ],
+        axis=1,
+    )
+    return t + traj.t[k0], pos
+
+
+def run_demo(
+    cfg: FleetConfig,
+    *,
+    run_dir: Path,
+    duration_s: float,
+    seed: int = 0,
+    console: Console | None = None,
+    source: str = "",
+    agent_args: tuple[str, ...] = (),
+    extra_agent_args: dict[str, tuple[str, ...]] | None = None,
+    on_ready: Callable[[LocalFleet], None] | None = None,
+    record: bool = True,
+) -> dict[str, Any]:
+    """Run the demo (module doc) and return its summary; raises FleetError on failure.
+
+    ``record``: ``fleet record`` into ``run.mcap`` and every agent's tick log into
+    ``agents/<id>.mcap`` (:class:`~fleet.ops.launch.LocalFleet`).
+
+    ``on_ready`` is called once every agent is alive (tests use it to act on the run).
+    Ctrl-C ends the run early: the summary then has ``"interrupted": true``.
+    """
+    err = console if console is not None else Console(stderr=True)
+    live_ok = err.is_terminal
+
+    def progress(message: str) -> None:
+        err.print(f"[dim]fleet demo:[/] {message}", highlight=False)
+
+    fleet = LocalFleet(
+        cfg,
+        run_dir,
+        seed=seed,
+        agent_args=agent_args,
+        extra_agent_args=extra_agent_args or {},
+        progress=progress,
+        record=record,
+    )
+    obs = DemoObserver(cfg)
+    interrupted = False
+    started_at = time.monotonic()
+    bus: Bus | None = None
+    ran_s = 0.0
+    try:
+        fleet.start()
+        zconf = isolated_config(["tcp/127.0.0.1:0"], [fleet.endpoint(r) for r in cfg.robot_ids])
+        bus = Bus(cfg.key_prefix, None, zconf).open()
+        # the 10 Hz poses: enough for a view, and no load on the agents' full-rate States
+        bus.subscribe_states(obs.on_state, frozenset(cfg.robot_ids), kind="pose")
+        bus.subscribe_diag(obs.on_diag)
+        _wait_alive(bus, fleet, cfg, progress)
+        fleet.write_endpoints()
+        progress(f"all {len(cfg.robots)} agents up; endpoints in {fleet.endpoints_path}")
+        if on_ready is not None:
+            on_ready(fleet)
+        started_at = time.monotonic()
+        try:
+            with Live(
+                _live_view(cfg, obs, 0.0, duration_s),
+                console=err,
+                refresh_per_second=4,
+                transient=False,
+            ) if live_ok else _NoLive() as live:
+                next_log = started_at + _LOG_EVERY_S
+                while (ran_s := time.monotonic() - started_at) < duration_s:
+                    dead = [n for n in fleet.dead() if n.startswith("agent-") or n == "record"]
+                    if dead:
+                        name = dead[0]
+                        raise FleetError(
+                            f"{name} exited during the run: {fleet.tail(name, 1) or 'see its log'}"
+                        )
+                    live.update(_live_view(cfg, obs, ran_s, duration_s))
+                    if not live_ok and time.monotonic() >= next_log:
+                        next_log += _LOG_EVERY_S
+                        progress(_one_line(cfg, obs, ran_s))
+                    time.sleep(_REFRESH_S)
+        except KeyboardInterrupt:
+            interrupted = True
+            progress("interrupted: stopping the fleet")
+    finally:
+        ended_wall_s = time.time() if fleet.started else None
+        if bus is not None:
+            bus.close()
+        codes = fleet.stop()
+    return _finish(cfg, fleet, obs, codes, interrupted, ran_s, source, err, ended_wall_s)
+
+
+class _NoLive:
+    """Stands in for rich's Live when stderr is not a terminal (logs, CI)."""
+
+    def __enter__(self) -> _NoLive:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def update(self, renderable: object) -> None:
+        return None
+
+
+def _one_line(cfg: FleetConfig, obs: DemoObserver, elapsed: float) -> str:
+    states, diags = obs.snapshot()
+    driving = sum(1 for d in diags.values() if isinstance(d.get("safety"), dict)
+                  and d["safety"].get("driving"))
+    text = f"{elapsed:5.1f} s: {driving}/{len(cfg.robots)} driving"
+    if len(states) == len(cfg.robots):
+        pos = np.array([[states[r].pos for r in cfg.robot_ids]])
+        offsets = np.array([r.offset for r in cfg.robots])
+        text += f", formation error {float(formation_error(pos, offsets)[0]) * 100:.1f} cm (est.)"
+    return text
+
+
+def _wait_alive(
+    bus: Bus, fleet: LocalFleet, cfg: FleetConfig, progress: Callable[[str], None]
+) -> None:
+    want = set(cfg.robot_ids)
+    deadline = time.monotonic() + _ALIVE_TIMEOUT_S
+    while True:
+        dead = fleet.dead()
+        if dead:
+            raise FleetError(f"{dead[0]} exited while starting: {fleet.tail(dead[0], 1)}")
+        alive = bus.alive_peers(timeout_s=0.5)
+        if want <= alive:
+            return
+        if time.monotonic() > deadline:
+            missing = ", ".join(sorted(want - alive))
+            raise FleetError(
+                f"agents {missing} did not come up within {_ALIVE_TIMEOUT_S:.0f} s; "
+                f"see {fleet.log_dir}"
+            )
+        time.sleep(0.2)
+
+
+def _finish(
+    cfg: FleetConfig,
+    fleet: LocalFleet,
+    obs: DemoObserver,
+    codes: dict[str, int | None],
+    interrupted: bool,
+    ran_s: float,
+    source: str,
+    err: Console,
+    ended_wall_s: float | None,
+) -> dict[str, Any]:
+    from fleet.report.plotting import plot_demo
+
+    offsets = np.array([r.offset for r in cfg.robots])
+    traj = read_truth(fleet.truth_path, cfg.robot_ids)
+    if ended_wall_s is not None:
+        # After the agents are stopped the world keeps running at rest: not the run's.
+        traj = traj.until(ended_wall_s)
+    summ = summarize(traj, offsets)
+    links = obs.link_report()
+    measured = {
+        (lk["from"], lk["to"]): lk["age_ms"] / 1e3 for lk in links if lk["age_ms"] is not None
+    }
+    measured_verdict = _verdict_for(cfg, measured)
+    model = simulate_like(cfg, traj, measured)
+    model_rms = None
+    model_diverged = False
+    if model is not None:
+        t_m, pos_m = model
+        k0 = int(np.searchsorted(traj.t, t_m[0]))
+        diff = traj.pos[k0 : k0 + t_m.size] - pos_m[: traj.t.size - k0]
+        (x0, y0), (x1, y1) = cfg.room
+        reach = 2.0 * max(x1 - x0, y1 - y0)
+        model_diverged = not bool(np.all(np.isfinite(pos_m)) and np.abs(pos_m).max() < reach)
+        if model_diverged:
+            # The unstable model leaves any room: draw it only while it is in this one.
+            inside = (
+                (pos_m[..., 0] > x0 - 0.5) & (pos_m[..., 0] < x1 + 0.5)
+                & (pos_m[..., 1] > y0 - 0.5) & (pos_m[..., 1] < y1 + 0.5)
+            )
+            pos_m = np.where(np.cumprod(inside, axis=0)[..., None] > 0, pos_m, np.nan)
+            model = (t_m, pos_m)
+        else:
+            model_rms = round(float(np.sqrt((diff**2).sum(axis=2).mean())), 4)
+    plot_path = fleet.run_dir / "plot.png"
+    title = f"fleet demo: {source or cfg.fleet.name}, {len(cfg.robots)} robots"
+    plot_demo(traj, offsets, cfg.room, plot_path, title=title, model=model)
+    _, diags = obs.snapshot()
+    robots: dict[str, Any] = {}
+    for rid in cfg.robot_ids:
+        d = diags.get(rid, {})
+        safety = d.get("safety", {}) if isinstance(d.get("safety"), dict) else {}
+        loop = d.get("loop", {}) if isinstance(d.get("loop"), dict) else {}
+        k = cfg.index[rid]
+        robots[rid] = {
+            "final_pos": [round(float(v), 4) for v in traj.pos[-1, k]] if len(traj) else None,
+            "state": "driving" if safety.get("driving") else safety.get("reason"),
+            "safety_stops": safety.get("stops"),
+            "hold_reasons": safety.get("reasons"),
+            "guard_actions": safety.get("actions"),
+            "drops": d.get("drops"),
+            "jitter_ms": loop.get("jitter_ms"),
+            "exit_code": codes.get(f"agent-{rid}"),
+        }
+    summary: dict[str, Any] = {
+        "robots": len(cfg.robots),
+        "converged": summ.converged and not interrupted,
+        "formation_error_m": _round(summ.formation_error_m),
+        "velocity_spread_mps": _round(summ.velocity_spread_mps),
+        "time_to_converge_s": _round(summ.time_to_converge_s, 2),
+        "initial_formation_error_m": _round(summ.initial_error_m),
+        "mcap": str(fleet.mcap_path) if fleet.record else None,
+        "agent_logs": {r: str(fleet.agent_log(r)) for r in cfg.robot_ids} if fleet.record
+        else None,
+        "recording": _recording(fleet) if fleet.record else None,
+        "plot": str(plot_path),
+        "run_dir": str(fleet.run_dir),
+        "duration_s": round(ran_s, 2),
+        "interrupted": interrupted,
+        "model_rms_m": model_rms,
+        "model_diverged": model_diverged,
+        # fleet analyze's verdict for the ages the controllers actually saw
+        "measured_delays_verdict": measured_verdict,
+        "links": links,
+        "per_robot": robots,
+    }
+    (fleet.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _print_summary(summary, err)
+    return summary
+
+
+def _recording(fleet: LocalFleet) -> dict[str, Any] | None:
+    """The recorder's own account of the run (its ``recorder`` metadata) and each
+    agent log's ticks and drops; None where a file has no summary."""
+    from fleet.recording.mcap_read import summary_of
+
+    got = summary_of(fleet.mcap_path)
+    rec = None if got is None else got[1].get("recorder")
+    logs = {}
+    for rid in fleet.cfg.robot_ids:
+        entry = summary_of(fleet.agent_log(rid))
+        logs[rid] = None if entry is None else entry[1].get("agent_log")
+    return {
+        "messages": None if rec is None else rec.get("received"),
+        "drops": None if rec is None else rec.get("drops"),
+        "undecoded": None if rec is None else rec.get("undecoded"),
+        "agent_logs": logs,
+    }
+
+
+def _verdict_for(
+    cfg: FleetConfig, ages: dict[tuple[str, str], float]
+) -> dict[str, Any] | None:
+    """``fleet analyze``'s ``delays`` verdict with each link's delay replaced by the age
+    at use its receiver measured (links without a measurement keep their delay)."""
+    from fleet.analysis.margin import VERDICT_KEYS, analyze_measured
+
+    if not ages:
+        return None
+    try:
+        verdict = analyze_measured(cfg, ages).get("delays")
+    except FleetError:
+        return None
+    if not isinstance(verdict, dict):
+        return None
+    return {k: verdict.get(k) for k in VERDICT_KEYS}
+
+
+def _round(value: float | None, digits: int = 4) -> float | None:
+    return None if value is None else round(value, digits)
+
+
+def _print_summary(summary: dict[str, Any], err: Console) -> None:
+    ok = summary["converged"]
+    verdict = "[green]converged[/]" if ok else "[red]did not converge[/]"
+    fe = summary["formation_error_m"]
+    vs = summary["velocity_spread_mps"]
+    ttc = summary["time_to_converge_s"]
+    err.print(
+        f"fleet demo: {summary['robots']} robots {verdict}: formation error "
+        f"{'-' if fe is None else f'{fe * 100:.1f} cm'}, velocity spread "
+        f"{'-' if vs is None else f'{vs * 100:.1f} cm/s'}"
+        + ("" if ttc is None else f", within {FORMATION_TOL_M * 100:g} cm after {ttc:.1f} s")
+        + (
+            ""
+            if summary["model_rms_m"] is None
+            else f"; RMS distance from the model {summary['model_rms_m'] * 100:.1f} cm"
+        ),
+        highlight=False,
+    )
+    t = Table(title="links: configured delay and what the agents saw")
+    for col in ("link", "delay (ms)", "transport p50 (ms)", "age at use (ms)"):
+        t.add_column(col, justify="right")
+    for lk in summary["links"]:
+        t.add_row(
+            f"{lk['from']} -> {lk['to']}",
+            f"{lk['delay_s'] * 1e3:.1f}",
+            "-" if lk["latency_ms"] is None else f"{lk['latency_ms']:.1f}",
+            "-" if lk["age_ms"] is None else f"{lk['age_ms']:.1f}",
+        )
+    err.print(t)
+    v = summary.get("measured_delays_verdict")
+    if v:
+        margin = v.get("delay_scale_margin")
+        err.print(
+            "verdict for the measured ages: "
+            + ("[green]stable[/]" if v.get("stable") else "[red]not stable[/]")
+            + ("" if margin is None else f", every age may grow x{margin:.2f}"),
+            highlight=False,
+        )
+    rec = summary.get("recording")
+    if summary.get("mcap"):
+        drops = None if rec is None else rec.get("drops")
+        err.print(
+            f"recording: {summary['mcap']} ({'?' if rec is None else rec.get('messages')} "
+            f"messages, {'?' if drops is None else drops} dropped); agent logs in "
+            f"{Path(summary['mcap']).parent / 'agents'}",
+            highlight=False,
+        )
+        unfinished = [r for r, v in (rec or {}).get("agent_logs", {}).items() if v is None]
+        if unfinished:
+            err.print(
+                f"[red]agent logs not finished[/] (no summary; readable up to the last "
+                f"flush): {', '.join(unfinished)}; see logs/agent-<id>.log",
+                highlight=False,
+            )
+    bad = {r: p["exit_code"] for r, p in summary["per_robot"].items() if p["exit_code"] != 0}
+    if bad:
+        err.print(
+            "[red]agents that did not exit cleanly[/] (exit code; -9: killed after "
+            f"{STOP_TIMEOUT_S:.0f} s): "
+            + ", ".join(f"{r} {c}" for r, c in bad.items()),
+            highlight=False,
+        )
+    err.print(f"plot: {summary['plot']}   run: {summary['run_dir']}", highlight=False)

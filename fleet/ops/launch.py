@@ -1,0 +1,434 @@
+"""A whole fleet on this machine, as separate processes: emulator, netem, one agent each.
+
+:class:`LocalFleet` is what ``fleet demo`` (and the end-to-end tests and benchmarks)
+start. Its processes, all writing their logs into the run directory::
+
+    fleet emulate --truth truth.jsonl --devices-json devices.json   (boards and tags)
+    python -m sim_hw.netem_serve --spec netem_spec.json --ready netem.json
+    fleet agent --robot <id> -l tcp/127.0.0.1:<own port> -e <proxy or peer> ...   (x N)
+    fleet record -o run.mcap -e <every agent>      (with record=True; the agents then
+                                                    also log to agents/<id>.mcap)
+
+Zenoh wiring (DESIGN.md pitfalls): every agent listens on its own free loopback port;
+multicast and gossip scouting are off so that no agent learns another's real endpoint,
+and a peer does not route for two others, so every pair of agents is connected once,
+the later one in config order connecting to the earlier. A pair with a link in either
+direction connects through its own netem proxy, with the delay of the link carried in
+each direction (``links[].delay``; a direction without a link gets the other
+direction's delay); a pair without a link connects directly (they only need each
+other's position for separation).
+
+Why the unused direction is delayed too: a two-way exchange cannot tell a clock offset
+from a difference between the two directions' delays (NTP's blind spot), so each agent's
+clock-offset estimate is off by half that difference. A radio link is roughly
+symmetric; a proxy that delayed one direction only would put half the link's delay into
+the offset estimate and make the controller's matched self-delay wrong by as much.
+
+Clean shutdown (:meth:`LocalFleet.stop`, also on any failure during start): the agents
+get SIGINT (they e-stop their boards and close), then the emulator (it removes its
+ptys), then netem and the recorder (which so hears the agents to their end), each
+waited for and killed if it does not go. Every child also gets
+SIGTERM from the kernel if this process dies first (``PR_SET_PDEATHSIG``), so not even
+a ``kill -9`` of the demo leaves processes behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Self
+
+from fleet.config import FleetConfig, to_toml
+from fleet.errors import FleetError
+from fleet.runtime.procs import die_with_parent
+
+__all__ = ["LOCALHOST", "LocalFleet", "PairLink", "free_port", "plan_links", "write_json_atomic"]
+
+log = logging.getLogger(__name__)
+
+LOCALHOST = "127.0.0.1"
+_START_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 8.0
+
+# Fast reconnects: agents start together, so the first connect to a peer that does not
+# listen yet fails; Zenoh's default retry waits a second and more.
+_ZENOH_FILE = {
+    "connect": {
+        "retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5}
+    },
+    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+}
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind((LOCALHOST, 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass(frozen=True, slots=True)
+class PairLink:
+    """How two agents are connected: ``client`` connects to ``server``'s port, through a
+    proxy named ``name`` unless ``direct``. ``to_server_s`` delays the client's bytes
+    (its States, used by the server), ``to_client_s`` the server's."""
+
+    name: str
+    server: str
+    client: str
+    to_server_s: float
+    to_client_s: float
+    direct: bool
+
+
+def plan_links(cfg: FleetConfig) -> list[PairLink]:
+    """One :class:`PairLink` per pair of robots (see the module doc)."""
+    delay = {(d.source, d.target): d.delay for d in cfg.directed_links()}
+    ids = cfg.robot_ids
+    out: list[PairLink] = []
+    for i, a in enumerate(ids):
+        for b in ids[i + 1 :]:
+            ba, ab = delay.get((b, a)), delay.get((a, b))
+            # A direction that no link uses still carries the other's replies and pings:
+            # it gets the same delay, as a radio link would, so that the round trip that
+            # fleet ping and the clock sync measure is symmetric.
+            out.append(
+                PairLink(
+                    name=f"{a}-{b}",
+                    server=a,
+                    client=b,
+                    to_server_s=ba if ba is not None else (ab or 0.0),
+                    to_client_s=ab if ab is not None else (ba or 0.0),
+                    direct=ba is None and ab is None,
+                )
+            )
+    return out
+
+
+def _fleet_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "fleet.cli", *args]
+
+
+@dataclass
+class _Child:
+    name: str
+    proc: subprocess.Popen[bytes]
+    log_path: Path
+    log_file: IO[bytes]
+    cmd: list[str]
+
+
+@dataclass
+class LocalFleet:
+    """The processes of one local run in ``run_dir`` (created if missing).
+
+    ``agent_args`` adds flags to every ``fleet agent``; ``extra_agent_args`` per robot.
+    ``record``: run ``fleet record`` into ``run.mcap`` and give every agent
+    ``--log agents/<id>.mcap``.
+    """
+
+    cfg: FleetConfig
+    run_dir: Path
+    seed: int = 0
+    agent_args: Sequence[str] = ()
+    extra_agent_args: Mapping[str, Sequence[str]] = field(default_factory=dict)
+    progress: Callable[[str], None] = lambda message: None
+    record: bool = False
+
+    def __post_init__(self) -> None:
+        self.run_dir = Path(self.run_dir)
+        self.config_path = self.run_dir / "fleet.toml"
+        self.devices_path = self.run_dir / "devices.json"
+        # the emulator's fault hooks (python -m sim_hw.emulator_control --control-file)
+        self.emulator_control_path = self.run_dir / "emulator_control.json"
+        self.truth_path = self.run_dir / "truth.jsonl"
+        self.netem_spec_path = self.run_dir / "netem_spec.json"
+        self.netem_path = self.run_dir / "netem.json"
+        self.zenoh_path = self.run_dir / "zenoh.json5"
+        self.endpoints_path = self.run_dir / "endpoints.json"
+        self.log_dir = self.run_dir / "logs"
+        self.mcap_path = self.run_dir / "run.mcap"
+        self.agent_log_dir = self.run_dir / "agents"
+        self.links = plan_links(self.cfg)
+        self.ports: dict[str, int] = {}
+        self.connect: dict[str, list[str]] = {}
+        self.devices: dict[str, dict[str, str]] = {}
+        self._children: list[_Child] = []
+        self._agents: dict[str, _Child] = {}
+        self._stopped = False
+
+    # -- lifecycle ---------------------------------------------------------------------
+
+    def start(self) -> Self:
+        """Start everything; on any failure, stop what was started and raise FleetError."""
+        try:
+            self._start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def _start(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.log_dir.mkdir(exist_ok=True)
+        # A reused run directory: files of the last run must not pass for this one's.
+        for stale in (self.devices_path, self.netem_path, self.endpoints_path, self.truth_path,
+                      self.mcap_path, *self.agent_log_dir.glob("*.mcap")):
+            stale.unlink(missing_ok=True)
+        self.config_path.write_text(to_toml(self.cfg), encoding="utf-8")
+        self.zenoh_path.write_text(json.dumps(_ZENOH_FILE, indent=2) + "\n", encoding="utf-8")
+        self.progress("starting the emulator")
+        self._spawn(
+            "emulate",
+            _fleet_cmd(
+                "emulate",
+                "--config",
+                str(self.config_path),
+                "--devices-json",
+                str(self.devices_path),
+                "--truth",
+                str(self.truth_path),
+                "--seed",
+                str(self.seed),
+                "--control-file",
+                str(self.emulator_control_path),
+            ),
+        )
+        self.ports = {rid: free_port() for rid in self.cfg.robot_ids}
+        spec = {
+            "seed": self.seed,
+            "links": {
+                p.name: {
+                    "target": [LOCALHOST, self.ports[p.server]],
+                    "forward": {"delay_ms": p.to_server_s * 1e3},
+                    "backward": {"delay_ms": p.to_client_s * 1e3},
+                }
+                for p in self.links
+                if not p.direct
+            },
+        }
+        self.netem_spec_path.write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")
+        self.progress("starting the netem proxies")
+        self._spawn(
+            "netem",
+            [
+                sys.executable,
+                "-m",
+                "sim_hw.netem_serve",
+                "--spec",
+                str(self.netem_spec_path),
+                "--ready",
+                str(self.netem_path),
+            ],
+        )
+        self.devices = self._wait_json(self.devices_path, "emulate")
+        proxies: dict[str, str] = self._wait_json(self.netem_path, "netem")["links"]
+        self.connect = {rid: [] for rid in self.cfg.robot_ids}
+        for p in self.links:
+            endpoint = (
+                f"tcp/{LOCALHOST}:{self.ports[p.server]}" if p.direct else proxies[p.name]
+            )
+            self.connect[p.client].append(endpoint)
+        self.progress(f"starting {len(self.cfg.robots)} agents")
+        for rid in self.cfg.robot_ids:
+            args = [
+                "agent",
+                "--config",
+                str(self.config_path),
+                "--robot",
+                rid,
+                "--motor",
+                self.devices[rid]["motor"],
+                "--uwb",
+                self.devices[rid]["uwb"],
+                "-c",
+                str(self.zenoh_path),
+                "-l",
+                self.endpoint(rid),
+                "--no-multicast-scouting",
+                "--no-gossip-scouting",
+                *self.agent_args,
+                *self.extra_agent_args.get(rid, ()),
+            ]
+            if self.record:
+                args += ["--log", str(self.agent_log(rid))]
+            for endpoint in self.connect[rid]:
+                args += ["-e", endpoint]
+            self._agents[rid] = self._spawn(f"agent-{rid}", _fleet_cmd(*args))
+        if self.record:
+            self.progress(f"recording into {self.mcap_path}")
+            args = [
+                "record", "--config", str(self.config_path), "-o", str(self.mcap_path),
+                "--keep-existing", "-c", str(self.zenoh_path), "-l", f"tcp/{LOCALHOST}:0",
+                "--no-multicast-scouting", "--no-gossip-scouting",
+            ]
+            for rid in self.cfg.robot_ids:
+                args += ["-e", self.endpoint(rid)]
+            self._spawn("record", _fleet_cmd(*args))
+
+    @property
+    def started(self) -> bool:
+        """Whether any child was started."""
+        return bool(self._children)
+
+    def agent_log(self, robot_id: str) -> Path:
+        """Where robot ``robot_id``'s agent logs its ticks (with ``record``)."""
+        return self.agent_log_dir / f"{robot_id}.mcap"
+
+    def endpoint(self, robot_id: str) -> str:
+        """The Zenoh endpoint robot ``robot_id``'s agent listens on."""
+        return f"tcp/{LOCALHOST}:{self.ports[robot_id]}"
+
+    def write_endpoints(self) -> Path:
+        """Write ``endpoints.json`` (DESIGN.md: a run's files) and return its path."""
+        robots = {r: self.endpoint(r) for r in self.ports}
+        write_json_atomic(self.endpoints_path, {"robots": robots})
+        return self.endpoints_path
+
+    def dead(self) -> list[str]:
+        """Names of children that exited (an agent that crashed, say)."""
+        return [c.name for c in self._children if c.proc.poll() is not None]
+
+    def tail(self, name: str, lines: int = 5) -> str:
+        """The last lines of a child's log, for error messages."""
+        for c in self._children:
+            if c.name == name:
+                with contextlib.suppress(OSError):
+                    text = c.log_path.read_text(encoding="utf-8", errors="replace")
+                    return "\n".join(text.strip().splitlines()[-lines:])
+        return ""
+
+    def stop(self) -> dict[str, int | None]:
+        """Stop every child (agents, then the emulator, then netem); their exit codes."""
+        codes: dict[str, int | None] = {}
+        if self._stopped:
+            return codes
+        self._stopped = True
+        agents = [c for c in self._children if c.name.startswith("agent-")]
+        others = [c for c in self._children if not c.name.startswith("agent-")]
+        emulate = [c for c in others if c.name == "emulate"]
+        rest = [c for c in others if c.name != "emulate"]
+        for group in (agents, emulate, rest):
+            for c in group:
+                if c.proc.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        c.proc.send_signal(signal.SIGINT)
+            deadline = time.monotonic() + STOP_TIMEOUT_S
+            for c in group:
+                try:
+                    c.proc.wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.warning("%s did not stop in %.0f s: killed", c.name, STOP_TIMEOUT_S)
+                    c.proc.kill()
+                    c.proc.wait()
+                codes[c.name] = c.proc.returncode
+                c.log_file.close()
+        return codes
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def pids(self) -> list[int]:
+        return [c.proc.pid for c in self._children]
+
+    def names(self) -> list[str]:
+        """The children's names: ``emulate``, ``netem``, ``agent-<id>``, ``record``."""
+        return [c.name for c in self._children]
+
+    def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = STOP_TIMEOUT_S,
+             ) -> int | None:
+        """Send ``sig`` to child ``name`` (a fault: SIGKILL by default) and wait for it
+        to exit; its exit status (negative: the signal), None if it did not exit."""
+        c = self._child(name)
+        with contextlib.suppress(ProcessLookupError):
+            c.proc.send_signal(sig)
+        try:
+            return c.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def restart(self, name: str, extra_args: Sequence[str] = ()) -> None:
+        """Start child ``name`` again with its command line (plus ``extra_args``), as a
+        supervisor would after a crash; it must have exited. Its log goes on in the same
+        file. Call it from a thread that lives as long as the fleet (the main thread):
+        the child's ``PR_SET_PDEATHSIG`` fires when the *thread* that started it ends."""
+        c = self._child(name)
+        if c.proc.poll() is None:
+            raise FleetError(f"{name} is still running; kill it first")
+        c.log_file.close()
+        self._children.remove(c)
+        child = self._spawn(name, [*c.cmd, *extra_args], append=True)
+        if name.startswith("agent-"):
+            self._agents[name[len("agent-"):]] = child
+
+    def pid(self, name: str) -> int:
+        return self._child(name).proc.pid
+
+    def _child(self, name: str) -> _Child:
+        for c in self._children:
+            if c.name == name:
+                return c
+        raise FleetError(f"no process {name!r} in this fleet; there are {', '.join(self.names())}")
+
+    # -- helpers -----------------------------------------------------------------------
+
+    def _spawn(self, name: str, cmd: list[str], *, append: bool = False) -> _Child:
+        log_path = self.log_dir / f"{name}.log"
+        log_file = open(log_path, "ab" if append else "wb")  # noqa: SIM115  # closed in stop()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            env=env,
+            # Own session: a Ctrl-C in the terminal reaches the demo alone, which then
+            # stops the children in order.
+            start_new_session=True,
+            preexec_fn=die_with_parent,  # only a prctl call, no locks taken
+        )
+        child = _Child(name, proc, log_path, log_file, cmd)
+        self._children.append(child)
+        return child
+
+    def _wait_json(self, path: Path, name: str) -> Any:
+        deadline = time.monotonic() + _START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if path.exists():
+                with contextlib.suppress(ValueError, OSError):
+                    return json.loads(path.read_text(encoding="utf-8"))
+            for c in self._children:
+                if c.name == name and c.proc.poll() is not None:
+                    raise FleetError(
+                        f"{name} exited with status {c.proc.returncode} while starting: "
+                        f"{self.tail(name, 1) or 'see ' + str(c.log_path)}"
+                    )
+            time.sleep(0.05)
+        raise FleetError(
+            f"{name} did not start within {_START_TIMEOUT_S:.0f} s; see {self.log_dir}"
+        )
+
+
+def write_json_atomic(path: Path, obj: Mapping[str, Any]) -> None:
+    """Write ``obj`` as JSON so that readers see no file or all of it (temp file, rename)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

@@ -1,0 +1,38 @@
+"""Gain design: a better margin under the stated constraints, or a clear no."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fleet.analysis.gain_design import LEMMA2_SAFETY, suggest_gains
+from fleet.analysis.stability import delay_scale_margin, lemma2
+from fleet.analysis.topology import Topology
+from fleet.cli import _peak_speed_sim
+from fleet.config import load_config
+
+PHYSICAL = Path(__file__).resolve().parents[2] / "examples" / "paper_physical.toml"
+
+
+def test_suggestion_beats_configured_margin_within_constraints() -> None:
+    cfg = load_config(PHYSICAL)
+    s = suggest_gains(cfg, peak_speed=_peak_speed_sim)
+    assert s.best is not None
+    assert s.best.margin > s.current.margin
+    assert s.margin_gain == pytest.approx(s.best.margin / s.current.margin)
+    # The constraints it claims hold, checked independently.
+    assert s.best.decay >= s.min_decay * (1 - 1e-9)
+    assert s.best.peak_speed is not None and s.best.peak_speed <= s.max_speed
+    topo = Topology.from_config(cfg)
+    lim = lemma2(topo.eigenvalues(), s.best.k1, s.best.k2, cfg.fleet.noise_floor).k1_limit
+    assert lim is None or s.best.k1 < LEMMA2_SAFETY * lim
+    margin, _, _ = delay_scale_margin(topo, s.best.k1, s.best.k2, 1.0, 2.0)
+    assert margin == pytest.approx(s.best.margin, rel=1e-6)
+
+
+def test_impossible_speed_limit_gives_no_suggestion() -> None:
+    cfg = load_config(PHYSICAL)
+    s = suggest_gains(cfg, max_speed=0.01, peak_speed=_peak_speed_sim, grid=4)
+    assert s.best is None
+    assert "peak speed" in s.reason
