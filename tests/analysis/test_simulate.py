@@ -14,8 +14,10 @@ import pytest
 from numpy.typing import NDArray
 from scipy.integrate import solve_ivp
 
-import fleet.analysis.sim as fsim
+import fleet.analysis.sim.plan as sim_plan
 from fleet.analysis.sim import NoiseSpec, SimProblem, SimResult, noise_from_config, simulate
+from fleet.analysis.sim.engine import Engine
+from fleet.analysis.sim.problem import sim_options
 from fleet.config import parse_config
 from fleet.errors import FleetError, SimulationError
 from fleet.report.plotting import plot_run
@@ -205,18 +207,20 @@ def test_two_robots_zero_delay_closed_form(self_delay: str) -> None:
 
 
 @pytest.mark.parametrize("freeze", [True, False])
-def test_constant_velocity_consensus_stays_exact(
-    freeze: bool, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_constant_velocity_consensus_stays_exact(freeze: bool) -> None:
     # in formation and moving together: the matched law applies no force at all
-    monkeypatch.setattr(fsim, "_FREEZE_CONSENSUS_AXES", freeze)
     n = 5
     offsets = np.random.default_rng(3).uniform(-2, 2, (n, 2))
     x0 = offsets + np.array([1.0, -0.5])
     v0 = np.tile([0.3, -0.2], (n, 1))
     delays = np.random.default_rng(4).uniform(0.05, 0.09, (n, n))
     p = make_problem(ring(n), delays, x0, v0=v0, offsets=offsets, k2=1.4)
-    res = simulate(p, duration=20.0, noise=ZETA2, n_out=41)
+    if freeze:
+        res = simulate(p, duration=20.0, noise=ZETA2, n_out=41)
+    else:
+        # the integrator on both axes, though both start in consensus motion
+        options = sim_options(duration=20.0, noise=ZETA2, n_out=41)
+        res = Engine(sim_plan.build_plan(p, options, axes=(0, 1))).run()
     exact = x0[None] + res.t[:, None, None] * v0[None]
     assert np.abs(res.x[0] - exact).max() < 1e-11  # round-off only
     assert np.abs(res.v[0] - v0).max() < 1e-13
@@ -348,7 +352,7 @@ def test_fast_path_matches_general_path(monkeypatch: pytest.MonkeyPatch) -> None
     p = random_digraph_problem(7, 12, 0.3, path=False)
     kw = {"duration": 6.1, "noise": ZETA2, "runs": 2, "n_out": 123, "fast_forward": False}
     fast = simulate(p, **kw)  # type: ignore[arg-type]
-    monkeypatch.setattr(fsim, "_FAST_MAX_ROWS", 0)
+    monkeypatch.setattr(sim_plan, "_FAST_MAX_ROWS", 0)
     general = simulate(p, **kw)  # type: ignore[arg-type]
     assert "fast" in fast.method and "fast" not in general.method
     assert np.abs(fast.x - general.x).max() < 1e-12
@@ -361,7 +365,7 @@ def test_lifted_block_map_matches_the_fast_path(monkeypatch: pytest.MonkeyPatch)
     p = random_digraph_problem(11, 6, 0.4, path=True)
     kw = {"duration": 20.0, "dt": 0.01, "noise": ZETA2, "runs": 2, "n_out": 123}
     lifted = simulate(p, fast_forward=False, **kw)  # type: ignore[arg-type]
-    monkeypatch.setattr(fsim, "_LIFT_MAX_ENTRIES", 0)
+    monkeypatch.setattr(sim_plan, "_LIFT_MAX_ENTRIES", 0)
     plain = simulate(p, fast_forward=False, **kw)  # type: ignore[arg-type]
     assert "lifted" in lifted.method and "lifted" not in plain.method
     assert np.abs(lifted.x).max() > 0.5  # a real trajectory, not a collapsed one

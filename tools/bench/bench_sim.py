@@ -722,12 +722,18 @@ def environment() -> dict[str, Any]:
     with contextlib.suppress(ImportError, OSError):
         import hashlib
 
-        import fleet
+        import fleet.analysis.sim
 
-        path = os.path.join(os.path.dirname(fleet.__file__), "simulate.py")
-        with open(path, "rb") as src:
-            sim["sha256"] = hashlib.sha256(src.read()).hexdigest()[:16]
-        sim["mtime"] = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(os.path.getmtime(path)))
+        # the simulator is a package: one digest over its sources, the newest mtime
+        folder = os.path.dirname(fleet.analysis.sim.__file__)
+        paths = sorted(os.path.join(folder, f) for f in os.listdir(folder) if f.endswith(".py"))
+        digest = hashlib.sha256()
+        for path in paths:
+            with open(path, "rb") as src:
+                digest.update(os.path.basename(path).encode() + b"\0" + src.read())
+        sim["sha256"] = digest.hexdigest()[:16]
+        newest = max(os.path.getmtime(path) for path in paths)
+        sim["mtime"] = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(newest))
     return {
         "fleet_simulate": sim,
         "python": platform.python_version(),
@@ -801,7 +807,7 @@ def main(argv: list[str] | None = None) -> int:
     if fleet_err is not None:
         log(f"fleet.analysis.sim unavailable ({fleet_err}); running the others only")
 
-    env = environment()  # before the runs: the fleet/analysis/sim/__init__.py that was imported
+    env = environment()  # before the runs: the fleet/analysis/sim/ sources that were imported
     t_start = time.perf_counter()
     rows: list[Row] = []
     for case in cases.values():
@@ -811,7 +817,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print_table(rows, targets)
     wall = time.perf_counter() - t_start
-    print(f"\nwall time {wall:.1f} s; fleet/analysis/sim/__init__.py {env['fleet_simulate']}")
+    print(f"\nwall time {wall:.1f} s; fleet/analysis/sim/ {env['fleet_simulate']}")
     if args.json:
         payload = {
             "environment": env,
