@@ -6,34 +6,25 @@ declared publisher per key, at ``start + (log_time - first - offset) / rate``:
 ``first`` is the first message of any raw channel, so keys left out by the filters
 keep their place in time, and ``offset`` (``start_offset_s``) skips the beginning.
 
-Why a reader of its own (:class:`RecordingReader`) rather than the ``mcap`` library's
-``iter_messages``: the replay must put a message within a couple of milliseconds of
-its time while reading the file in the same thread, and the library decompresses and
-parses a whole chunk (a second of the fleet, 0.5 MB for 16 robots at 100 Hz) in one
-call of several milliseconds, its stream reader parses every message index record on
-the way, and, on a file without a summary (a recorder killed with SIGKILL), it sorts
-the whole file in memory and then raises on the torn end, losing everything.
-:class:`RecordingReader` walks the records itself (the MCAP layout is small: a 9-byte
-opcode/length header per record), decompresses a chunk a slice at a time (the
-streaming APIs of ``zstandard`` and ``lz4``, which ``mcap`` itself uses), and does
-that work in the gaps between due messages (:meth:`RecordingReader.pump` with a
-deadline). Messages come out in log-time order through a heap: a message is released
-only once every chunk that may hold an earlier one has been read (the chunks' own
-start times, from the summary when the file has one or from the chunk records as they
-come). Memory stays at a few chunks, whatever the file's length. A torn file replays
-every complete record before the tear and says so (``truncated``).
+The file is read by :class:`fleet.recording.mcap_read.McapScan`, in log-time order,
+in slices that fit between two due messages (:meth:`~fleet.recording.mcap_read.McapScan.pump`
+with a deadline): a whole chunk (a second of the fleet, 0.5 MB for 16 robots at
+100 Hz) takes several milliseconds to decompress and parse, and the replay must put a
+message within a couple of milliseconds of its time while reading the file in the same
+thread. A torn file replays every complete record before the tear and says so
+(``truncated``).
 
 Timing. One thread does everything, in this order of preference: put what is due;
-read the file ahead (up to :data:`LOOKAHEAD_NS` of the recording) in slices that end
-:data:`WORK_MARGIN_S` before the next message is due; sleep until :data:`SPIN_S`
-before it (a sleep here wakes 0.1-0.2 ms late); spin on ``time.perf_counter`` for the
-rest. Reading comes before sleeping because at ten times the speed a 16-robot fleet's
-messages are 60 us apart: there are no long gaps to read a chunk in, only many short
-ones. For every message the put's lateness (put time minus due time) goes into a
-histogram of 1 % bins (bounded memory for any length of replay): :class:`ReplayStats`
-reports p50, p99 and the exact maximum. On this 2-core machine that is 0.05-0.3 ms
-p99 for 4 robots at 50 Hz replayed ten times faster, 0.05-1.3 ms for 16 at 100 Hz
-(tools/bench/bench_replay.py and its README).
+read the file ahead (up to :data:`~fleet.recording.mcap_read.LOOKAHEAD_NS` of the
+recording) in slices that end :data:`WORK_MARGIN_S` before the next message is due;
+sleep until :data:`SPIN_S` before it (a sleep here wakes 0.1-0.2 ms late); spin on
+``time.perf_counter`` for the rest. Reading comes before sleeping because at ten times
+the speed a 16-robot fleet's messages are 60 us apart: there are no long gaps to read a
+chunk in, only many short ones. For every message the put's lateness (put time minus
+due time) goes into a histogram of 1 % bins (bounded memory for any length of replay):
+:class:`ReplayStats` reports p50, p99 and the exact maximum. On this 2-core machine that
+is 0.05-0.3 ms p99 for 4 robots at 50 Hz replayed ten times faster, 0.05-1.3 ms for 16
+at 100 Hz (tools/bench/bench_replay.py and its README).
 Subscribers with Python callbacks in the replaying process compete for the GIL with
 the replay thread, and a thread waiting for the GIL can wait a whole switch interval
 (5 ms): at 16 robots x 100 Hz x 10 that made p99 11-14 ms. Subscribe from another
@@ -45,58 +36,48 @@ process where timing matters.
 Errors::
 
     FleetError
-     +-- ReplayError   a file that cannot be replayed (not MCAP, unreadable, nothing on
-                       raw channels, no key matching the filters); one line naming the
-                       file and what to do
+     +-- ReplayError   a file that cannot be replayed (not MCAP, unreadable, another
+                       program's file, nothing on raw channels, no key matching the
+                       filters); one line naming the file and what to do
     ConfigError        an impossible option (rate <= 0, a negative offset, a bad regex)
 """
 
 from __future__ import annotations
 
 import heapq
-import io
 import logging
 import math
 import os
 import re
-import struct
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Final, NamedTuple
+from typing import Any, Final
 
 import zenoh
-import zstandard
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Metadata
 
 from fleet.errors import ConfigError, FleetError
 from fleet.recording.mcap_layout import RAW_PREFIX
+from fleet.recording.mcap_read import (
+    ChannelInfo,
+    McapScan,
+    RecordingInfo,
+    ReplayError,
+    inspect_recording,
+)
 
-__all__ = [
-    "ChannelInfo",
-    "RecordedMessage",
-    "RecordingInfo",
-    "RecordingReader",
-    "ReplayError",
-    "ReplayStats",
-    "Replayer",
-    "inspect_recording",
-]
+# inspect_recording is named here too: ``fleet replay`` inspects the file (for its
+# Zenoh settings) and hands the result to the Replayer
+__all__ = ["ReplayStats", "Replayer", "inspect_recording"]
 
 log = logging.getLogger(__name__)
 
-MAGIC: Final = b"\x89MCAP0\r\n"
 SPIN_S: Final = 0.0002  # sleep until this long before a put, then spin
 SLICE_S: Final = 0.0002  # longest piece of reading done between two due messages
 WORK_MIN_S: Final = 0.00006  # a gap this long before a due message is used for reading
 WORK_MARGIN_S: Final = 0.00003  # reading stops this long before the message is due
-LOOKAHEAD_NS: Final = 2_000_000_000  # read ahead this much of the recording, no more
 MAX_SLEEP_S: Final = 0.05  # stop, pause and progress are looked at this often at least
 PROGRESS_S: Final = 0.25
 MIN_PASS_S: Final = 0.05  # a looping replay of an instant-long file still breathes
@@ -104,642 +85,6 @@ MIN_PASS_S: Final = 0.05  # a looping replay of an instant-long file still breat
 # put right after declare_publisher was lost by the subscriber 1 time in 5, although
 # matching_status was already true; 0.2 s later, never.
 DECLARE_SETTLE_S: Final = 0.2
-PIECE: Final = 8 * 1024  # decompressed bytes taken at a time (about 10 us)
-_INF: Final = 1 << 64  # later than any log time (uint64 ns)
-
-_HEADER: Final = struct.Struct("<BQ")  # record opcode, content length
-_MESSAGE: Final = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_CHUNK: Final = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
-_U64: Final = struct.Struct("<Q")
-_MESSAGE_OP: Final = int(Opcode.MESSAGE)
-_CHANNEL_OP: Final = int(Opcode.CHANNEL)
-_CHUNK_OP: Final = int(Opcode.CHUNK)
-
-
-class ReplayError(FleetError):
-    """A recording that cannot be replayed; ``str()`` is one line naming the file."""
-
-
-# -- what a file holds ---------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class ChannelInfo:
-    """One MCAP channel: its id, topic and message encoding."""
-
-    id: int
-    topic: str
-    encoding: str
-
-    @property
-    def raw_key(self) -> str | None:
-        """The Zenoh key of a ``raw/K`` channel (``K``), else ``None``."""
-        return self.topic[len(RAW_PREFIX):] if self.topic.startswith(RAW_PREFIX) else None
-
-
-class RecordedMessage(NamedTuple):
-    """One message as :meth:`RecordingReader.messages` yields it."""
-
-    log_time: int
-    publish_time: int
-    sequence: int
-    channel: ChannelInfo
-    data: bytes
-
-
-@dataclass(frozen=True, slots=True)
-class _ChunkHead:
-    start_ns: int
-    end_ns: int
-    offset: int  # of the chunk record in the file
-    usize: int = 0  # its records' uncompressed size
-    compression: str = ""
-    data: bytes = b""
-    torn: bool = False  # the file ends inside this chunk
-    channels: frozenset[int] | None = None  # channels with messages in it (summary), if known
-
-
-@dataclass
-class RecordingInfo:
-    """What :func:`inspect_recording` learns about a file without reading its messages.
-
-    ``indexed``: the file has a summary with chunk indexes (a finished recording), read
-    in chunk order through them; otherwise the records are walked from the start.
-    ``truncated``: the data section is cut short (a recorder that was killed, or a copy
-    cut short): records may be missing. A file whose data is whole but whose summary is
-    torn is not indexed and not truncated. ``start_ns``/``end_ns``: log times of its
-    first and last message (any channel; ``None`` without messages). ``channels``: those
-    known before reading the chunks (all of them for an indexed file). ``metadata``:
-    name -> string map.
-    """
-
-    path: Path
-    indexed: bool
-    truncated: bool
-    start_ns: int | None
-    end_ns: int | None
-    channels: dict[int, ChannelInfo]
-    metadata: dict[str, dict[str, str]]
-    message_counts: dict[int, int] | None = None  # per channel id, from the summary
-    chunks: list[_ChunkHead] = field(default_factory=list, repr=False)
-
-    @property
-    def duration_s(self) -> float:
-        if self.start_ns is None or self.end_ns is None:
-            return 0.0
-        return (self.end_ns - self.start_ns) / 1e9
-
-    def raw_keys(self) -> list[str]:
-        """The keys of the raw channels known so far, sorted."""
-        return sorted({k for c in self.channels.values() if (k := c.raw_key) is not None})
-
-
-def _open(path: Path) -> IO[bytes]:
-    try:
-        f = open(path, "rb")  # noqa: SIM115  # the caller closes it
-    except OSError as exc:
-        raise ReplayError(
-            f"{path}: cannot read: {exc.strerror or exc}; give the path of a recording"
-        ) from None
-    if f.read(len(MAGIC)) != MAGIC:
-        f.close()
-        raise ReplayError(
-            f"{path}: not an MCAP file (it does not start with the MCAP magic); give a "
-            "recording made by fleet record"
-        )
-    return f
-
-
-def _channel(body: bytes) -> ChannelInfo:
-    rec = Channel.read(ReadDataStream(io.BytesIO(body)))
-    return ChannelInfo(rec.id, rec.topic, rec.message_encoding)
-
-
-def inspect_recording(path: str | os.PathLike[str]) -> RecordingInfo:
-    """Look at ``path``: its summary if it has one, else its top-level records (chunk
-    times, metadata) without decompressing anything. Raises :class:`ReplayError` if it
-    cannot be read or is not MCAP."""
-    p = Path(path)
-    f = _open(p)
-    try:
-        info = _from_summary(p, f)
-        if info is None:
-            info = _from_walk(p, f)
-        return info
-    finally:
-        f.close()
-
-
-def _from_summary(path: Path, f: IO[bytes]) -> RecordingInfo | None:
-    """The info from the summary section, or None when there is none to trust."""
-    try:
-        f.seek(0)
-        reader = SeekingReader(f)
-        summary = reader.get_summary()
-        if summary is None or not summary.chunk_indexes:
-            return None
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    except Exception:  # a torn or damaged end, however it fails: walk the records
-        return None
-    channels = {cid: ChannelInfo(cid, c.topic, c.message_encoding)
-                for cid, c in summary.channels.items()}
-    chunks = sorted(
-        (
-            _ChunkHead(
-                ci.message_start_time,
-                ci.message_end_time,
-                ci.chunk_start_offset,
-                channels=frozenset(ci.message_index_offsets) or None,
-            )
-            for ci in summary.chunk_indexes
-        ),
-        key=lambda h: (h.start_ns, h.offset),
-    )
-    stats = summary.statistics
-    counts = dict(stats.channel_message_counts) if stats is not None else None
-    if stats is not None and stats.message_count:
-        start, end = stats.message_start_time, stats.message_end_time
-    else:
-        start = min(h.start_ns for h in chunks)
-        end = max(h.end_ns for h in chunks)
-    empty = stats is not None and stats.message_count == 0
-    return RecordingInfo(path, True, False, None if empty else start, None if empty else end,
-                         channels, metadata, counts, chunks)
-
-
-def _from_walk(path: Path, f: IO[bytes]) -> RecordingInfo:
-    walker = _Walker(path, f, read_chunks=False)
-    chunks: list[_ChunkHead] = []
-    start: int | None = None
-    end: int | None = None
-    while (item := walker.next()) is not None:
-        if isinstance(item, _ChunkHead):
-            if item.start_ns or item.end_ns:  # an empty chunk has 0, 0
-                chunks.append(item)
-                start = item.start_ns if start is None else min(start, item.start_ns)
-                end = item.end_ns if end is None else max(end, item.end_ns)
-        else:
-            lt = item[0]
-            start = lt if start is None else min(start, lt)
-            end = lt if end is None else max(end, lt)
-    return RecordingInfo(path, False, walker.truncated, start, end, walker.channels,
-                         walker.metadata, None, [])
-
-
-class _Walker:
-    """The top-level records of an MCAP file, in file order, from just after the magic.
-
-    :meth:`next` returns the next chunk (a :class:`_ChunkHead`, with its compressed
-    bytes when ``read_chunks``) or top-level message ``(log, publish, seq, cid, data)``;
-    it hands channels to ``on_channel``, keeps metadata and skips everything else
-    (message indexes are seeked over, never parsed). ``None`` at the end of the data
-    section or of the file; a record cut short by the end of the file sets ``truncated``.
-    """
-
-    def __init__(self, path: Path, f: IO[bytes], *, read_chunks: bool,
-                 on_channel: Callable[[ChannelInfo], None] | None = None) -> None:
-        self.path = path
-        self.f = f
-        self.read_chunks = read_chunks
-        self.on_channel = on_channel
-        self.size = os.fstat(f.fileno()).st_size
-        self.channels: dict[int, ChannelInfo] = {}
-        self.metadata: dict[str, dict[str, str]] = {}
-        self.truncated = False
-        self.damaged: list[int] = []  # offsets of chunk records that make no sense
-        self.done = False
-        f.seek(len(MAGIC))
-
-    def _end(self, truncated: bool) -> None:
-        self.done = True
-        self.truncated = self.truncated or truncated
-
-    def next(self) -> _ChunkHead | tuple[int, int, int, int, bytes] | None:
-        f = self.f
-        while not self.done:
-            offset = f.tell()
-            header = f.read(_HEADER.size)
-            if len(header) < _HEADER.size:
-                self._end(True)
-                break
-            op, length = _HEADER.unpack(header)
-            whole = offset + _HEADER.size + length <= self.size
-            if op == _CHUNK_OP:
-                head = _read_chunk(f, offset, length, self.read_chunks, self.size)
-                if head is not None and not head.torn:
-                    f.seek(offset + _HEADER.size + length)
-                    return head
-                if head is None and whole:  # its fields contradict its length: skip it
-                    self.damaged.append(offset)
-                    f.seek(offset + _HEADER.size + length)
-                    continue
-                self._end(True)
-                return head  # what a torn chunk holds is still read
-            if not whole:
-                self._end(True)
-                break
-            if op in (Opcode.DATA_END, Opcode.FOOTER):
-                self._end(False)
-                break
-            if op == _MESSAGE_OP:
-                body = f.read(length)
-                if length < _MESSAGE.size:
-                    continue
-                cid, seq, lt, pt = _MESSAGE.unpack_from(body)
-                return lt, pt, seq, cid, body[_MESSAGE.size:]
-            if op == _CHANNEL_OP:
-                try:
-                    ch = _channel(f.read(length))
-                except (McapError, struct.error, UnicodeDecodeError):
-                    continue
-                self.channels[ch.id] = ch
-                if self.on_channel is not None:
-                    self.on_channel(ch)
-            elif op == Opcode.METADATA:
-                try:
-                    md = Metadata.read(ReadDataStream(io.BytesIO(f.read(length))))
-                except (McapError, struct.error, UnicodeDecodeError):
-                    continue
-                self.metadata[md.name] = dict(md.metadata)
-            else:
-                f.seek(length, io.SEEK_CUR)
-        return None
-
-
-def _read_chunk(
-    f: IO[bytes], offset: int, length: int, with_data: bool, size: int
-) -> _ChunkHead | None:
-    """The chunk record at ``offset`` whose content is ``length`` bytes; with its
-    compressed records when ``with_data``. A record the end of the file cuts short keeps
-    what is there and is ``torn``; ``None`` if its fixed fields are not all there or
-    contradict ``length`` (a damaged record)."""
-    f.seek(offset + _HEADER.size)
-    fixed = f.read(_CHUNK.size)
-    if len(fixed) < _CHUNK.size:
-        return None
-    start, end, usize, _crc, clen = _CHUNK.unpack(fixed)
-    if clen > 16 or _CHUNK.size + clen + _U64.size > length:  # "zstd", "lz4", ""
-        return None
-    comp = f.read(clen)
-    size_field = f.read(_U64.size)
-    if len(comp) < clen or len(size_field) < _U64.size:
-        return None
-    (records_len,) = _U64.unpack(size_field)
-    if _CHUNK.size + clen + _U64.size + records_len > length or start > end:
-        return None
-    body_start = offset + _HEADER.size + _CHUNK.size + clen + _U64.size
-    torn = body_start + records_len > size or offset + _HEADER.size + length > size
-    data = b""
-    if with_data:
-        data = f.read(records_len)
-        torn = torn or len(data) < records_len
-    try:
-        compression = comp.decode()
-    except UnicodeDecodeError:
-        return None
-    return _ChunkHead(start, end, offset, usize, compression, data, torn)
-
-
-class _Lz4Pieces:
-    """``read(n)`` over an lz4 frame, decompressed ``n`` bytes at a time."""
-
-    def __init__(self, data: bytes) -> None:
-        import lz4.frame  # type: ignore[import-untyped]  # no stubs; comes with mcap
-
-        self._d = lz4.frame.LZ4FrameDecompressor()
-        self._data: bytes | None = data
-
-    def read(self, n: int) -> bytes:
-        data, self._data = self._data, None
-        if data is not None:
-            return bytes(self._d.decompress(data, max_length=n))
-        if self._d.eof or self._d.needs_input:
-            return b""
-        return bytes(self._d.decompress(b"", max_length=n))
-
-
-def _pieces(path: Path, compression: str, data: bytes) -> Callable[[int], bytes]:
-    """A ``read(n)`` of the decompressed records of a chunk."""
-    if compression == "":
-        return io.BytesIO(data).read
-    if compression == "zstd":
-        return zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)).read
-    if compression == "lz4":
-        return _Lz4Pieces(data).read
-    raise ReplayError(
-        f"{path}: chunk compression {compression!r} is not supported; convert the file "
-        "to zstd, lz4 or no compression first (e.g. with the mcap CLI's compress command)"
-    )
-
-
-# -- reading messages in log-time order ----------------------------------------------------
-
-_Item = tuple[int, int, int, int, int, bytes]  # log, order, channel id, publish, seq, data
-_WALK_BUDGET: Final = 1024  # top-level messages read in one step (files without chunks)
-
-
-class RecordingReader:
-    """The messages of a recording in log-time order, read a slice at a time.
-
-    ``want(channel)`` picks the channels whose messages are kept (decided once per
-    channel; ``on_channel`` is told of each kept one as it is found). Either iterate
-    :meth:`messages`, or, in a loop that has other things to do in time (the replay),
-    call :meth:`pump` with a deadline and take :meth:`peek` / :meth:`pop` while
-    :meth:`ready`. ``cutoff_ns``: messages logged before it are dropped when read (a
-    start offset). :meth:`close` (or ``with``) closes the file. After the end,
-    ``truncated`` says whether the file was torn or damaged and ``read_error`` why
-    reading stopped early, if it did.
-    """
-
-    def __init__(
-        self,
-        info: RecordingInfo,
-        want: Callable[[ChannelInfo], bool] | None = None,
-        *,
-        on_channel: Callable[[ChannelInfo], None] | None = None,
-    ) -> None:
-        self.info = info
-        self.path = info.path
-        self._want_fn = want
-        self._on_channel = on_channel
-        self.channels: dict[int, ChannelInfo] = {}
-        self._want: dict[int, bool] = {}
-        self.cutoff_ns = 0
-        self.truncated = info.truncated
-        self.read_error: str | None = None
-        self.heap: list[_Item] = []
-        self.done = False  # every record has been read (the heap may still hold some)
-        self._order = 0
-        self._f: IO[bytes] | None = _open(info.path)
-        self._size = os.fstat(self._f.fileno()).st_size
-        self._walker: _Walker | None = None
-        self._chunk_index = 0
-        self._next: _ChunkHead | None = None  # the next chunk to decompress (walk)
-        self._walk_ns = 0  # log time of the last top-level message read (walk)
-        self._cur: _ChunkHead | None = None  # the chunk being parsed
-        self._read: Callable[[int], bytes] | None = None
-        self._buf = b""
-        self._pos = 0
-        try:
-            if info.indexed:
-                for ch in info.channels.values():
-                    self._register(ch)
-            else:
-                self._walker = _Walker(info.path, self._f, read_chunks=True,
-                                       on_channel=self._register)
-            self._advance()
-        except BaseException:
-            self.close()
-            raise
-
-    @property
-    def metadata(self) -> dict[str, dict[str, str]]:
-        """The file's metadata records (those read so far, for a walked file)."""
-        if self._walker is None:
-            return dict(self.info.metadata)
-        return {**self.info.metadata, **self._walker.metadata}
-
-    # -- lifecycle
-
-    def close(self) -> None:
-        f, self._f = self._f, None
-        if f is not None:
-            f.close()
-        self._read = None
-        self._cur = None
-        self.done = True
-
-    def __enter__(self) -> RecordingReader:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def _register(self, ch: ChannelInfo) -> None:
-        if ch.id in self.channels:
-            return
-        self.channels[ch.id] = ch
-        keep = self._want_fn(ch) if self._want_fn is not None else True
-        self._want[ch.id] = keep
-        if keep and self._on_channel is not None:
-            self._on_channel(ch)
-
-    # -- order
-
-    @property
-    def safe_ns(self) -> int:
-        """Every message not read yet is logged at or after this time."""
-        if self._cur is not None:
-            return self._cur.start_ns
-        if self.done:
-            return _INF
-        if self.info.indexed:
-            chunks = self.info.chunks
-            return chunks[self._chunk_index].start_ns if self._chunk_index < len(chunks) else _INF
-        if self._next is not None:
-            return self._next.start_ns
-        return self._walk_ns
-
-    def ready(self) -> bool:
-        """The heap's first message is the next one in log-time order."""
-        heap = self.heap
-        return bool(heap) and (self.done or heap[0][0] <= self.safe_ns)
-
-    def finished(self) -> bool:
-        return self.done and not self.heap
-
-    def wants_more(self) -> bool:
-        """Reading on would help: not at the end, and less than LOOKAHEAD_NS read ahead
-        (which bounds the memory to a few chunks)."""
-        if self.done:
-            return False
-        heap = self.heap
-        return not heap or self.safe_ns < heap[0][0] + LOOKAHEAD_NS
-
-    def peek(self) -> _Item:
-        return self.heap[0]
-
-    def pop(self) -> _Item:
-        return heapq.heappop(self.heap)
-
-    # -- reading
-
-    def pump(self, deadline: float) -> None:
-        """Read until ``deadline`` (``time.perf_counter``) or the end of a chunk; at
-        least one step, however late it is."""
-        if self.done:
-            return
-        if self._cur is None:
-            self._advance()
-        else:
-            self._parse(deadline)
-
-    def _fail(self, why: str) -> None:
-        """Stop reading: the file cannot be read on from here."""
-        self.read_error = self.read_error or why
-        self.truncated = True
-        log.warning("%s: %s; using what was read before it", self.path, why)
-        self._cur = None
-        self._read = None
-        self.done = True
-
-    def _damaged(self, head: _ChunkHead, why: str) -> None:
-        """Skip the rest of a chunk that cannot be read; the next one is still found
-        (through the index, or by the record's length)."""
-        self.read_error = self.read_error or f"the chunk at byte {head.offset} {why}"
-        self.truncated = True
-        log.warning("%s: the chunk at byte %d %s; skipping the rest of it", self.path,
-                    head.offset, why)
-
-    def _advance(self) -> None:
-        """Start the next chunk (reading the top-level records before it)."""
-        f = self._f
-        if f is None:
-            self.done = True
-            return
-        if self.info.indexed:
-            chunks = self.info.chunks
-            while self._chunk_index < len(chunks):
-                head = chunks[self._chunk_index]
-                self._chunk_index += 1
-                if head.end_ns < self.cutoff_ns or not self._has_wanted(head):
-                    continue
-                f.seek(head.offset)
-                header = f.read(_HEADER.size)
-                op, length = _HEADER.unpack(header) if len(header) == _HEADER.size else (0, 0)
-                full = (_read_chunk(f, head.offset, length, True, self._size)
-                        if op == _CHUNK_OP else None)
-                if full is None or full.torn:
-                    self._damaged(head, "that the index names is missing or damaged")
-                    continue
-                self._start(full)
-                return
-            self.done = True
-            return
-        walker = self._walker
-        assert walker is not None
-        if self._next is None:
-            self._next = self._walk(walker)
-            if self._next is None:
-                if walker.done:
-                    self._walk_end(walker)
-                return
-        head, self._next = self._next, None
-        self._start(head)
-        self._next = self._walk(walker)  # read ahead, so that safe_ns knows its start
-
-    def _walk_end(self, walker: _Walker) -> None:
-        self.done = True
-        self.truncated = self.truncated or walker.truncated
-
-    def _has_wanted(self, head: _ChunkHead) -> bool:
-        if head.channels is None:
-            return True
-        return any(self._want.get(cid, False) for cid in head.channels)
-
-    def _walk(self, walker: _Walker) -> _ChunkHead | None:
-        """Walk to the next chunk, pushing top-level messages on the way (at most
-        _WALK_BUDGET of them: then None with the walker not done)."""
-        for _ in range(_WALK_BUDGET):
-            item = walker.next()
-            while walker.damaged:
-                self._damaged(_ChunkHead(0, 0, walker.damaged.pop(0)), "is damaged")
-            if item is None:
-                return None
-            if isinstance(item, _ChunkHead):
-                return item
-            lt, pt, seq, cid, data = item
-            self._walk_ns = lt
-            if self._want.get(cid) and lt >= self.cutoff_ns:
-                self._order += 1
-                heapq.heappush(self.heap, (lt, self._order, cid, pt, seq, data))
-        return None
-
-    def _start(self, head: _ChunkHead) -> None:
-        self._read = _pieces(self.path, head.compression, head.data)
-        self._cur = head
-        self._buf = b""
-        self._pos = 0
-
-    def _end_chunk(self, leftover: int) -> None:
-        head = self._cur
-        self._cur = None
-        self._read = None
-        self._buf = b""
-        self._pos = 0
-        if head is not None and (head.torn or leftover):
-            self.truncated = True
-            if not head.torn:
-                self._damaged(head, "ends inside a record")
-        walker = self._walker
-        if walker is not None and self._next is None and walker.done:
-            self._walk_end(walker)
-
-    def _parse(self, deadline: float) -> None:
-        read = self._read
-        assert read is not None
-        buf, pos = self._buf, self._pos
-        want = self._want
-        heap = self.heap
-        cutoff = self.cutoff_ns
-        push = heapq.heappush
-        unpack_header = _HEADER.unpack_from
-        unpack_message = _MESSAGE.unpack_from
-        data_at = _HEADER.size + _MESSAGE.size
-        usize = self._cur.usize if self._cur is not None else 0
-        n = 0
-        try:
-            while True:
-                avail = len(buf) - pos
-                if avail >= _HEADER.size:
-                    op, length = unpack_header(buf, pos)
-                    if length > usize:
-                        raise ValueError(f"a record of {length} bytes in a chunk of {usize}")
-                    end = pos + _HEADER.size + length
-                    if end <= len(buf):
-                        if op == _MESSAGE_OP:
-                            cid, seq, lt, pt = unpack_message(buf, pos + _HEADER.size)
-                            if want.get(cid) and lt >= cutoff:
-                                self._order += 1
-                                push(heap, (lt, self._order, cid, pt, seq, buf[pos + data_at:end]))
-                        elif op == _CHANNEL_OP:
-                            self._register(_channel(buf[pos + _HEADER.size:end]))
-                        pos = end
-                        n += 1
-                        if not n & 7 and time.perf_counter() > deadline:
-                            return
-                        continue
-                    need = end - len(buf)
-                else:
-                    need = _HEADER.size - avail
-                piece = read(max(PIECE, need))
-                if not piece:
-                    self._end_chunk(len(buf) - pos)
-                    return
-                buf = buf[pos:] + piece
-                pos = 0
-                if time.perf_counter() > deadline:
-                    return
-        except (McapError, struct.error, UnicodeDecodeError, ValueError, zstandard.ZstdError,
-                RuntimeError) as exc:  # lz4 raises RuntimeError on bad data
-            head = self._cur
-            if head is not None and not head.torn:  # a torn one just ends at the tear
-                self._damaged(head, f"cannot be read ({exc})")
-            self._end_chunk(0)
-        finally:
-            if self._cur is not None:
-                self._buf, self._pos = buf, pos
-
-    def messages(self) -> Iterator[RecordedMessage]:
-        """Every wanted message in log-time order (reading as it goes)."""
-        while True:
-            if self.ready():
-                lt, _o, cid, pt, seq, data = heapq.heappop(self.heap)
-                yield RecordedMessage(lt, pt, seq, self.channels[cid], data)
-            elif self.done:
-                return
-            else:
-                self.pump(math.inf)
 
 
 # -- the replay ----------------------------------------------------------------------------
@@ -902,7 +247,7 @@ class Replayer:
         info = self.info
         if info.start_ns is None:
             raise ReplayError(f"{self.path}: holds no messages: nothing to replay")
-        if info.indexed:
+        if info.channels_complete:
             raw = [c for c in info.channels.values() if c.raw_key is not None]
             if info.message_counts is not None:
                 raw = [c for c in raw if info.message_counts.get(c.id, 0) > 0]
@@ -917,19 +262,20 @@ class Replayer:
             for t in sorted(self.topics - set(keys)):
                 log.warning("%s: topic %s was not recorded", self.path, t)
         else:
-            self._check_walked()
+            self._find_raw_channel()
         if self.start_offset_s > 0 and self.start_offset_s >= info.duration_s:
             raise ReplayError(
                 f"{self.path}: a start offset of {self.start_offset_s:g} s is past the end "
                 f"of the {info.duration_s:.1f} s recording; give a smaller offset"
             )
 
-    def _check_walked(self) -> None:
-        """An unindexed file: read chunks until a raw channel turns up (the recorder
+    def _find_raw_channel(self) -> None:
+        """A file whose channels are not all in its summary (no summary, or one that
+        does not repeat them): read chunks until a raw channel turns up (the recorder
         defines its channels in the first chunk), so that a file without any fails now."""
         found: list[ChannelInfo] = []
-        with RecordingReader(self.info, lambda ch: ch.raw_key is not None,
-                             on_channel=found.append) as reader:
+        with McapScan(self.info, lambda ch: ch.raw_key is not None,
+                      on_channel=found.append) as reader:
             while not found and not reader.done:
                 reader.pump(math.inf)
             if not found:
@@ -1026,8 +372,8 @@ class _Run:
         self.by_channel: dict[int, zenoh.Publisher | None] = {}  # None: filtered out
         self.key_of: dict[int, str] = {}
         self.counts: dict[int, int] = {}
-        self.readers: list[RecordingReader] = []
-        self.upcoming: RecordingReader | None = None  # the next pass, read ahead
+        self.readers: list[McapScan] = []
+        self.upcoming: McapScan | None = None  # the next pass, read ahead
         self.zero_ns: int | None = None
         self.offset_ns = round(rp.start_offset_s * 1e9)
         self.total_s = 0.0
@@ -1059,20 +405,20 @@ class _Run:
             self.declared_at = time.monotonic()
         self.by_channel[ch.id] = pub
 
-    def _reader(self) -> RecordingReader:
-        reader = RecordingReader(self.rp.info, lambda ch: ch.raw_key is not None,
-                                 on_channel=self._on_channel)
+    def _reader(self) -> McapScan:
+        reader = McapScan(self.rp.info, lambda ch: ch.raw_key is not None,
+                          on_channel=self._on_channel)
         self.readers.append(reader)
         if self.zero_ns is not None:
             reader.cutoff_ns = self.zero_ns + self.offset_ns
         return reader
 
-    def _drop(self, reader: RecordingReader) -> None:
+    def _drop(self, reader: McapScan) -> None:
         reader.close()
         if reader in self.readers:
             self.readers.remove(reader)
 
-    def _prefill(self, reader: RecordingReader, *, ahead: bool) -> bool:
+    def _prefill(self, reader: McapScan, *, ahead: bool) -> bool:
         """Read until the first message to publish is at hand; False if there is none.
         ``ahead``: then read ahead as far as the replay reads (before the clock starts;
         between two passes the gaps of the last one have done that)."""
@@ -1124,7 +470,7 @@ class _Run:
         if settle > 0:
             self.stop.wait(settle)
 
-    def _nothing(self, reader: RecordingReader) -> ReplayError:
+    def _nothing(self, reader: McapScan) -> ReplayError:
         rp = self.rp
         if self.zero_ns is None:
             return ReplayError(
@@ -1176,7 +522,7 @@ class _Run:
                 break
         return self._finish(first, time.perf_counter())
 
-    def _merge(self, reader: RecordingReader) -> None:
+    def _merge(self, reader: McapScan) -> None:
         self.stats.truncated = self.stats.truncated or reader.truncated
         self.stats.read_error = self.stats.read_error or reader.read_error
 
@@ -1196,7 +542,7 @@ class _Run:
         stats.error_max_ms = late.max_s * 1e3 if late.count else None
         return stats
 
-    def _call_progress(self, reader: RecordingReader, now: float, base: float) -> None:
+    def _call_progress(self, reader: McapScan, now: float, base: float) -> None:
         self.next_progress = now + PROGRESS_S
         if self.progress is None:
             return
@@ -1206,7 +552,7 @@ class _Run:
         except Exception:  # a display's bug must not end the replay
             log.exception("progress callback failed")
 
-    def _read_ahead(self, reader: RecordingReader, deadline: float) -> bool:
+    def _read_ahead(self, reader: McapScan, deadline: float) -> bool:
         """Use a gap: read this pass ahead, or, looping, the next pass's start. Returns
         whether there was anything to do."""
         if reader.wants_more():
@@ -1223,7 +569,7 @@ class _Run:
             return True
         return False
 
-    def _pass(self, reader: RecordingReader, base: float, inv: float) -> tuple[int, bool]:
+    def _pass(self, reader: McapScan, base: float, inv: float) -> tuple[int, bool]:
         """One pass over the file: (log time of its last message, whether it ran to the
         end rather than being stopped)."""
         rp = self.rp

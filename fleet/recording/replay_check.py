@@ -182,7 +182,8 @@ def check_log(path: str | Path, config: FleetConfig | None = None,
                          "record one with fleet agent --log FILE")
     if scan.truncated:
         report.complete = False
+        why = f" ({scan.read_error})" if scan.read_error else ""
         report.note = (report.note + "; " if report.note else "") + (
-            f"the file ends early ({scan.problem}), as a killed agent leaves it: checked "
-            "its complete ticks")
+            f"the file ends early{why}, as a killed agent leaves it: checked its complete "
+            "ticks")
     return report

@@ -1,7 +1,7 @@
 """``fleet replay --summary`` / ``--plot``: what a recording holds and how the fleet did.
 
 One pass over the file (:func:`scan_recording`, through
-:class:`~fleet.recording.replay.RecordingReader`, so a torn file is read up to its tear and
+:class:`~fleet.recording.mcap_read.McapScan`, so a torn file is read up to its tear and
 memory stays bounded) gathers:
 
 * per channel (MCAP topic): message count, rate, the largest gap between consecutive
@@ -46,7 +46,7 @@ from fleet.analysis.formation import FORMATION_TOL_M, VELOCITY_TOL_MPS, Trajecto
 from fleet.config import parse_config
 from fleet.errors import ConfigError
 from fleet.recording.mcap_layout import RAW_PREFIX
-from fleet.recording.replay import RecordingInfo, RecordingReader, ReplayError, inspect_recording
+from fleet.recording.mcap_read import McapScan, RecordingInfo, ReplayError, inspect_recording
 
 __all__ = [
     "GAP_PERIODS",
@@ -203,7 +203,8 @@ class _Resampler:
 
 def scan_recording(path: str | os.PathLike[str], *, grid_hz: float = GRID_HZ) -> RecordingScan:
     """Read the recording at ``path`` once (see the module doc). Raises
-    :class:`~fleet.recording.replay.ReplayError` for a file that is not MCAP or cannot be read."""
+    :class:`~fleet.recording.mcap_read.ReplayError` for a file that is not MCAP, cannot be
+    read or holds only channels of other software."""
     info = inspect_recording(path)
     channels: dict[str, _Channel] = {}
     by_id: dict[int, _Channel] = {}
@@ -215,9 +216,9 @@ def scan_recording(path: str | os.PathLike[str], *, grid_hz: float = GRID_HZ) ->
     period_known = False
     # A channel id -> (is raw, robot id) for the State channels whose States are used.
     state_src: dict[int, tuple[bool, str] | None] = {}
-    with RecordingReader(info) as reader:
-        for msg in reader.messages():
-            lt, ch = msg.log_time, msg.channel
+    with McapScan(info) as reader:
+        for ch, msg in reader.messages():
+            lt = msg.log_time
             if first_ns is None:
                 first_ns = lt
             last_ns = lt
@@ -226,7 +227,7 @@ def scan_recording(path: str | os.PathLike[str], *, grid_hz: float = GRID_HZ) ->
                 stats = channels.get(ch.topic)
                 if stats is None:
                     if not period_known:
-                        period_ns = _period_ns(reader.metadata)
+                        period_ns = _period_ns(reader.metadata_text)
                         period_known = True
                     stats = channels[ch.topic] = _Channel()
                     key = ch.raw_key or ch.topic
@@ -244,7 +245,7 @@ def scan_recording(path: str | os.PathLike[str], *, grid_hz: float = GRID_HZ) ->
                 continue
             resampler.add(lt, decoded[0], decoded[1:])
         truncated, read_error = reader.truncated, reader.read_error
-        metadata = reader.metadata
+        metadata = reader.metadata_text
     if last_ns is not None:
         resampler.finish(last_ns)
     fleet_md = metadata.get("fleet", {})
@@ -269,7 +270,7 @@ def _period_ns(metadata: dict[str, dict[str, str]]) -> int | None:
     return None
 
 
-def _state_source(topic: str, reader: RecordingReader) -> tuple[bool, str] | None:
+def _state_source(topic: str, reader: McapScan) -> tuple[bool, str] | None:
     """Whether messages of ``topic`` are the States to use: the raw channel of a state
     key, or its json channel when the key has no raw channel."""
     raw = topic.startswith(RAW_PREFIX)
@@ -488,7 +489,7 @@ def plot_recording(
 ) -> None:
     """Draw the recorded States as ``fleet demo`` draws its run (paths in the room, x(t),
     y(t), v_x(t), v_y(t)) into the PNG ``out_png``. Raises
-    :class:`~fleet.recording.replay.ReplayError` when the recording has no States to draw."""
+    :class:`~fleet.recording.mcap_read.ReplayError` when the recording has no States to draw."""
     from fleet.report.plotting import plot_demo
 
     scan = source if isinstance(source, RecordingScan) else scan_recording(source)

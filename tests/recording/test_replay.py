@@ -25,6 +25,7 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
 
 from fleet.analysis.formation import ring_config
 from fleet.config import FleetConfig
@@ -33,16 +34,10 @@ from fleet.net.bus import isolated_config
 from fleet.net.messages import State, diag_key, encode_state, pose_key, state_key
 from fleet.ops.launch import free_port
 from fleet.recording.mcap_layout import JSON, MSGPACK, RAW_PREFIX, json_bytes, schema_for_key
+from fleet.recording.mcap_read import McapScan, ReplayError, inspect_recording
 from fleet.recording.mcap_sink import Compression, McapSink
 from fleet.recording.recorder import Recorder, fleet_metadata
-from fleet.recording.replay import (
-    DECLARE_SETTLE_S,
-    RecordingReader,
-    Replayer,
-    ReplayError,
-    ReplayStats,
-    inspect_recording,
-)
+from fleet.recording.replay import DECLARE_SETTLE_S, Replayer, ReplayStats
 
 T0 = 1_800_000_000 * 10**9  # log times of the synthetic recordings start here (ns)
 MS = 1_000_000
@@ -434,6 +429,30 @@ def test_pause_stops_the_clock_and_resume_goes_on_from_there(
     assert result[0].paused_s >= paused_for - 0.05
 
 
+@pytest.mark.timeout(30)
+def test_a_file_whose_summary_does_not_repeat_its_channels_is_replayed(
+    tmp_path: Path, listener: Listener
+) -> None:
+    """The channel records are then only in the chunks (the official writer with
+    repeat_channels=False): every chunk is read for them."""
+    cfg = _cfg(2)
+    path = tmp_path / "run.mcap"
+    msgs = _synthetic(cfg, 1.0, diag_hz=5.0)
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=4096, repeat_channels=False)
+        w.start()
+        ids: dict[str, int] = {}
+        for key, lt, payload in msgs:
+            if key not in ids:
+                ids[key] = w.register_channel(RAW_PREFIX + key, MSGPACK, 0)
+            w.add_message(ids[key], lt, payload, lt, 0)
+        w.finish()
+    stats = _replayer(path, listener, rate=10.0).run(threading.Event())
+    assert listener.wait_for(len(msgs), 10)
+    assert [(k, d) for _t, k, d in listener.samples()] == [(k, d) for k, _lt, d in msgs]
+    assert stats.messages == len(msgs) and not stats.truncated
+
+
 # -- torn, damaged and wrong files ---------------------------------------------------------
 
 
@@ -547,9 +566,9 @@ def test_a_file_without_its_summary_is_read_in_the_same_order(tmp_path: Path) ->
     for path, indexed in ((full, True), (bare, False)):
         info = inspect_recording(path)
         assert info.indexed is indexed and not info.truncated
-        with RecordingReader(info, lambda ch: ch.raw_key is not None) as reader:
-            mine = [(m.channel.topic[len(RAW_PREFIX):], m.data, m.log_time)
-                    for m in reader.messages()]
+        with McapScan(info, lambda ch: ch.raw_key is not None) as reader:
+            mine = [(ch.topic[len(RAW_PREFIX):], m.data, m.log_time)
+                    for ch, m in reader.messages()]
         assert mine == reference
 
 
@@ -583,8 +602,8 @@ def test_a_damaged_chunk_is_skipped_and_the_rest_read(
     bad.write_bytes(bytes(data))
     info = inspect_recording(bad)
     assert info.indexed is indexed
-    with RecordingReader(info, lambda ch: ch.raw_key is not None) as reader:
-        got = [(m.channel.topic[len(RAW_PREFIX):], m.data) for m in reader.messages()]
+    with McapScan(info, lambda ch: ch.raw_key is not None) as reader:
+        got = [(ch.topic[len(RAW_PREFIX):], m.data) for ch, m in reader.messages()]
         assert reader.truncated and reader.read_error is not None
         assert f"the chunk at byte {chunk.chunk_start_offset} " in reader.read_error
     want = [(k, d) for k, d, _t in everything]

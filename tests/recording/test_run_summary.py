@@ -29,9 +29,9 @@ from fleet.net.bus import isolated_config
 from fleet.net.messages import State, diag_key, encode_state, state_key
 from fleet.ops.launch import free_port
 from fleet.recording.mcap_layout import JSON, MSGPACK, RAW_PREFIX, json_bytes, schema_for_key
+from fleet.recording.mcap_read import ReplayError
 from fleet.recording.mcap_sink import McapSink
 from fleet.recording.recorder import Recorder, fleet_metadata
-from fleet.recording.replay import ReplayError
 from fleet.recording.run_summary import GRID_HZ, plot_recording, render_summary, summarize_recording
 
 T0 = 1_800_000_000 * 10**9

@@ -19,6 +19,12 @@ Per case ``NxHZ`` (N robots at HZ):
    median (the median is the constant transport latency), p50, p99 and max of its
    magnitude. That is what a consumer of the replay sees: the replay's lateness plus
    Zenoh's jitter.
+4. reading, no replay: the CPU per message of a full pass over the file through
+   :class:`fleet.recording.mcap_read.McapScan` and through the ``mcap`` library's
+   ``iter_messages(log_time_order=True)``, and the longest the thread is held at once:
+   one :meth:`~fleet.recording.mcap_read.McapScan.pump` slice as the replay calls it,
+   against the longest wait between two messages of the library's iterator. Thread
+   CPU time, so what else runs on the machine moves these less than the timings.
 
 Target: replayer p99 lateness < 2 ms at rate 10 for 4 robots at 50 Hz (16 at 100 Hz
 is measured, with no target). The subscriber runs in its own process on purpose: a
@@ -49,8 +55,9 @@ from fleet.analysis.formation import ring_config
 from fleet.net.bus import isolated_config
 from fleet.net.messages import State, diag_key, encode_state, pose_key, state_key
 from fleet.ops.launch import free_port
+from fleet.recording.mcap_read import McapScan
 from fleet.recording.recorder import Recorder
-from fleet.recording.replay import Replayer, ReplayStats
+from fleet.recording.replay import SLICE_S, Replayer, ReplayStats
 
 TARGET_P99_MS = 2.0
 TARGET_CASE = (4, 50.0)
@@ -131,6 +138,38 @@ def recorded_times(path: Path) -> dict[tuple[str, bytes], int]:
             if ch.topic.startswith("raw/"):
                 out.setdefault((ch.topic[4:], msg.data), msg.log_time)
     return out
+
+
+def read_costs(path: Path) -> dict[str, float]:
+    """CPU per message and the longest hold of the thread, reading ``path`` with
+    McapScan (the replay's slices, then a plain pass) and with the mcap library."""
+    from mcap.reader import make_reader
+
+    scan = McapScan(path)
+    longest_slice = 0.0
+    while not scan.finished():
+        t = time.perf_counter()
+        scan.pump(t + SLICE_S)
+        longest_slice = max(longest_slice, time.perf_counter() - t)
+        while scan.ready():
+            scan.pop()
+    scan.close()
+    cpu0 = time.thread_time()
+    n = sum(1 for _ in McapScan(path).messages())
+    ours_cpu = time.thread_time() - cpu0
+    longest_step = 0.0
+    cpu0 = time.thread_time()
+    with open(path, "rb") as f:
+        last = time.perf_counter()
+        for _ in make_reader(f).iter_messages(log_time_order=True):
+            now = time.perf_counter()
+            longest_step = max(longest_step, now - last)
+            last = now
+    theirs_cpu = time.thread_time() - cpu0
+    return {"messages": n, "mcapscan_us_per_msg": 1e6 * ours_cpu / max(n, 1),
+            "mcapscan_longest_slice_ms": 1e3 * longest_slice,
+            "library_us_per_msg": 1e6 * theirs_cpu / max(n, 1),
+            "library_longest_step_ms": 1e3 * longest_step}
 
 
 # -- the subscriber process ----------------------------------------------------------------
@@ -214,12 +253,14 @@ def run_case(robots: int, hz: float, duration_s: float, rate: float,
         err = (t_rx - t_rx[0]) - (t_log - t_log[0]) / 1e9 / rate
         spacing = np.abs(err - np.median(err)) * 1e3
     sp50, sp99, spmax = quantiles(spacing)
+    reading = read_costs(path)
     return {
         "robots": robots, "hz": hz, "duration_s": duration_s, "rate": rate,
         "recording": {**rec, "raw_messages": n},
         "replay": {**stats.as_dict(), "cpu_s": cpu_s, "wall_s": wall_s},
         "subscriber": {"received": len(got), "unknown": unknown, "cpu_s": sub["cpu_s"],
                        "spacing_error_ms": {"p50": sp50, "p99": sp99, "max": spmax}},
+        "reading": reading,
     }
 
 
@@ -236,6 +277,12 @@ def report(r: dict[str, Any]) -> bool | None:
     print(f"  subscriber (another process): {sub['received']}/{rec['raw_messages']} "
           f"received, spacing error p50 {sp['p50']:.3f} ms, p99 {sp['p99']:.3f} ms, "
           f"max {sp['max']:.3f} ms; {_cpu(sub['cpu_s'])} while receiving")
+    rd = r["reading"]
+    print(f"  reading {rd['messages']} messages, no replay: McapScan "
+          f"{rd['mcapscan_us_per_msg']:.1f} us CPU per message, longest slice "
+          f"{rd['mcapscan_longest_slice_ms']:.2f} ms; mcap library (log-time order) "
+          f"{rd['library_us_per_msg']:.1f} us per message, longest step "
+          f"{rd['library_longest_step_ms']:.1f} ms")
     if (r["robots"], r["hz"]) == TARGET_CASE and r["rate"] == 10:
         ok = bool(rp["error_p99_ms"] < TARGET_P99_MS)
         print(f"  target replayer p99 < {TARGET_P99_MS:g} ms: {'met' if ok else 'MISSED'}")
