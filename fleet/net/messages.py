@@ -1,6 +1,6 @@
 """Wire messages of the fleet: State and Ping, as msgpack maps.
 
-The layout is the public contract of ``/work/shared/DESIGN.md`` ("Wire messages"),
+The layout is the public contract of ``docs/reference.md`` ("Wire messages"),
 decodable by any stock msgpack library::
 
     State       {"id": str, "seq": int, "t_ns": int, "pos": [x, y], "vel": [vx, vy]}
@@ -12,9 +12,9 @@ decodable by any stock msgpack library::
 A ping may carry ``"pad": bytes`` (``fleet ping --size``: a payload as large as the
 fleet's real messages), which the reply echoes, so both directions carry it.
 
-Keys not listed are ignored on decoding, because DESIGN.md allows new keys to be
-added ("these never change meaning"); an old agent must keep reading a newer
-sender's States. There is no version field, since DESIGN.md defines none.
+Keys not listed are ignored on decoding, because docs/reference.md allows new keys to
+be added ("a listed key never changes meaning"); an old agent must keep reading a newer
+sender's States. There is no version field, since docs/reference.md defines none.
 
 Inside the process messages are frozen, slotted dataclasses (cheap to build in the
 control loop); :func:`encode_state` and friends pack them with msgpack. Bytes from
@@ -34,7 +34,7 @@ disagree by seconds (the reason DESIGN.md says not to rely on Zenoh's clock), so
 "future" ``t_ns`` is legal; clock offsets are estimated from pings
 (:func:`ping_delay_offset_ns`). Ordering per sender is :class:`SeqFilter`'s job.
 
-Key expressions (DESIGN.md "Key expressions"): :func:`state_key`,
+Key expressions (docs/reference.md, "Key expressions"): :func:`state_key`,
 :func:`ping_key`, :func:`survey_key`, :func:`diag_key`, :func:`alive_key`,
 :func:`all_states_key` and :func:`robot_of_key`.
 """
@@ -90,7 +90,7 @@ __all__ = [
 
 MAX_MESSAGE_BYTES: Final = 4096
 """Largest payload decoded. A State is about 70 bytes; the rest is room for the keys
-DESIGN.md may add. Checked before unpacking, which also bounds every string, array
+later versions may add. Checked before unpacking, which also bounds every string, array
 and nesting depth inside, so a hostile payload cannot make the decoder allocate."""
 
 _INT64_MAX: Final = 2**63 - 1  # int64 ns reach the year 2262; seq never wraps in practice

@@ -1,22 +1,18 @@
-"""Tests of fleet.config: the fleet.toml models, their checks and the TOML writer."""
+"""Tests of fleet.config: the fleet.toml models, their checks and the errors of loading."""
 
 from __future__ import annotations
 
 import os
-import random
 from pathlib import Path
 
 import pydantic
 import pytest
 
 from fleet.config import (
-    Anchor,
     DirectedLink,
-    FleetConfig,
     FleetSection,
     Gains,
     Link,
-    Robot,
     UwbSection,
     ZenohSection,
     config_from_dict,
@@ -421,93 +417,3 @@ def test_config_from_dict() -> None:
 def test_parse_config_default_source() -> None:
     with pytest.raises(ConfigError, match=r"^<string>: robots: missing"):
         parse_config("")
-
-
-# -- the writer ---------------------------------------------------------------------------
-
-AWKWARD_STRINGS = [
-    "sim",
-    "/dev/ttyUSB0",
-    'socket://h:1?q="x"',
-    "C:\\ports\\COM3",
-    "ümlaut ✓",
-    "a\tb\x7f",
-]
-AWKWARD_FLOATS = [0.0, -0.0, 0.1, 1e-300, 5e-324, 1e20, 123456.789, -2.5, 1 / 3]
-
-
-def random_config(rng: random.Random) -> FleetConfig:
-    n = rng.randint(1, 6)
-    ids = rng.sample(["r1", "r2", "bot_3", "x-4", "a", "zz9", "robot-long_name-12345678"], n)
-    robots = tuple(
-        Robot(
-            id=rid,
-            offset=(rng.choice(AWKWARD_FLOATS), rng.uniform(-5, 5)),
-            start=(rng.uniform(-5, 5), rng.choice(AWKWARD_FLOATS)),
-            start_vel=(rng.uniform(-1, 1), 0.0),
-            motor=rng.choice(AWKWARD_STRINGS),
-            uwb=rng.choice(AWKWARD_STRINGS),
-        )
-        for rid in ids
-    )
-    pairs = [(a, b) for a in ids for b in ids if a != b]
-    rng.shuffle(pairs)
-    used: set[tuple[str, str]] = set()
-    links = []
-    for a, b in pairs[: rng.randint(0, len(pairs))]:
-        both = rng.random() < 0.3 and (b, a) not in used
-        if (a, b) in used:
-            continue
-        used.add((a, b))
-        if both:
-            used.add((b, a))
-        links.append(
-            Link(
-                from_=a,
-                to=b,
-                weight=rng.choice([1.0, 0.5, 2.0, rng.uniform(0.01, 10)]),
-                delay=rng.choice([0.0, 0.077, 1e-9, rng.uniform(0, 2)]),
-                both_ways=both,
-            )
-        )
-    bound = rng.uniform(1.0, 5.0)
-    return FleetConfig(
-        fleet=FleetSection(
-            name=rng.choice(["lab", "yard-2", "f_1"]),
-            prefix=rng.choice([None, "site/a", "Fleet_X/b-2/c"]),
-            rate_hz=rng.choice([50.0, 100.0, 1000.0, rng.uniform(0.1, 999)]),
-            noise_bound=bound,
-            noise_floor=rng.uniform(0.01, bound),
-            self_delay=rng.choice(["matched", "none"]),
-        ),
-        gains=Gains(k1=rng.uniform(0.01, 5), k2=rng.uniform(0.01, 5)),
-        robots=robots,
-        links=tuple(links),
-        uwb=UwbSection(
-            anchors=tuple(
-                Anchor(id=rng.choice(AWKWARD_STRINGS) + str(i), pos=(i, rng.uniform(0, 9), 2.5))
-                for i in range(rng.randint(3, 6))
-            )
-        ),
-        zenoh=ZenohSection(
-            mode=rng.choice(["peer", "client", "router"]),
-            connect=tuple(rng.sample(["tcp/127.0.0.1:7447", "udp/[::1]:7000", "tcp/h:1"], 2)),
-            listen=rng.choice([(), ("tcp/0.0.0.0:0",)]),
-        ),
-    )
-
-
-@pytest.mark.parametrize("seed", range(25))
-def test_to_toml_round_trips_generated_configs(seed: int) -> None:
-    cfg = random_config(random.Random(seed))
-    text = to_toml(cfg)
-    back = parse_config(text, f"seed{seed}.toml")
-    assert back == cfg
-    assert to_toml(back) == text
-
-
-def test_to_toml_of_minimal_config_lists_every_key() -> None:
-    text = to_toml(parse_config(MINIMAL))
-    for key in ("rate_hz", "noise_floor", "self_delay", "k2", "start_vel", "both_ways", "a4"):
-        assert key in text
-    assert "prefix" not in text

@@ -33,7 +33,7 @@ from fleet.ops.launch import free_port as free_port  # re-exported for the bench
 LOCALHOST = "127.0.0.1"
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
-ROOM_W, ROOM_L = 4.0, 5.0  # the default anchors' room (fleet.config._DEFAULT_ANCHORS)
+ROOM_W, ROOM_L = 4.0, 5.0  # the default anchors' room (fleet.config.model._DEFAULT_ANCHORS)
 MIN_SPACING_M = 0.45  # centre-to-centre on one circle (> 0.4 m, the brief's floor)
 RING_RADII_M = (1.6, 1.0, 0.4)  # concentric circles, 0.6 m apart, all inside the fence
 
