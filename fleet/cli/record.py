@@ -1,7 +1,6 @@
-"""``fleet record`` and ``fleet replay``: the parsers and commands (see :mod:`fleet.cli`).
-
-Kept apart from :mod:`fleet.cli` because the two carry many flags of their own (in the
-manner of ``ros2 bag record`` / ``ros2 bag play``); the work is in
+"""``fleet record`` and ``fleet replay``: recording a running fleet into MCAP and playing,
+summarizing or checking a recording, with many flags of their own (in the manner of
+``ros2 bag record`` / ``ros2 bag play``); the work is in
 :mod:`fleet.recording.recorder`, :mod:`fleet.recording.replay`,
 :mod:`fleet.recording.replay_check` and :mod:`fleet.recording.run_summary`.
 """
@@ -17,17 +16,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
-
-from fleet.cli import (
+from fleet.cli.common import (
     EXIT_OK,
     EXIT_UNSTABLE,
-    _add_zenoh_flags,
-    _load,
-    _non_negative,
-    _positive,
-    _stop_on_signals,
-    _zenoh_from_args,
+    add_zenoh_flags,
+    console,
+    load,
+    non_negative,
+    positive,
+    stop_on_signals,
+    zenoh_from_args,
 )
 from fleet.errors import ConfigError, FleetError
 
@@ -72,9 +70,9 @@ def add_parsers(sub: Any) -> None:
                      "are FILE_1.mcap, FILE_2.mcap, ...")
     rec.add_argument("--regex", metavar="RE", help="record only keys matching RE")
     rec.add_argument("--exclude-regex", metavar="RE", help="do not record keys matching RE")
-    rec.add_argument("--duration", type=_positive(float), metavar="SECONDS",
+    rec.add_argument("--duration", type=positive(float), metavar="SECONDS",
                      help="stop after this long (default: until Ctrl-C)")
-    rec.add_argument("--max-duration", type=_positive(float), metavar="SECONDS",
+    rec.add_argument("--max-duration", type=positive(float), metavar="SECONDS",
                      help="start a new file every SECONDS (ros2 bag's --max-bag-duration)")
     rec.add_argument("--max-size", type=parse_size, metavar="BYTES",
                      help="start a new file when one reaches BYTES, e.g. 500M "
@@ -88,7 +86,7 @@ def add_parsers(sub: Any) -> None:
                         "(a recorder restarted by a supervisor goes on in a new file)")
     rec.add_argument("--json", action="store_true",
                      help="print what was recorded as one JSON object on stdout")
-    _add_zenoh_flags(rec, tool=True)
+    add_zenoh_flags(rec, tool=True)
     rec.set_defaults(func=cmd_record)
 
     rp = sub.add_parser(
@@ -116,10 +114,10 @@ def add_parsers(sub: Any) -> None:
                     help="--check: run with this fleet.toml's gains and limits instead of "
                     "the logged ones; publishing: its [zenoh] section")
     rp.add_argument("--plot", metavar="PNG", help="draw the recorded run (paths, x(t), v(t))")
-    rp.add_argument("-r", "--rate", type=_positive(float), default=1.0, metavar="FACTOR",
+    rp.add_argument("-r", "--rate", type=positive(float), default=1.0, metavar="FACTOR",
                     help="time scale, e.g. 10 for ten times faster (default 1)")
     rp.add_argument("--loop", action="store_true", help="start again at the end")
-    rp.add_argument("--start-offset", type=_non_negative, default=0.0, metavar="SECONDS",
+    rp.add_argument("--start-offset", type=non_negative, default=0.0, metavar="SECONDS",
                     help="skip the first SECONDS of the recording")
     rp.add_argument("-p", "--start-paused", action="store_true",
                     help="start paused; Enter on the terminal toggles pause")
@@ -127,13 +125,13 @@ def add_parsers(sub: Any) -> None:
                     help="publish only these keys")
     rp.add_argument("--regex", metavar="RE", help="publish only keys matching RE")
     rp.add_argument("--exclude-regex", metavar="RE", help="do not publish keys matching RE")
-    rp.add_argument("--wait-for-subscribers", type=_non_negative, default=2.0,
+    rp.add_argument("--wait-for-subscribers", type=non_negative, default=2.0,
                     metavar="SECONDS",
                     help="before starting, wait up to SECONDS until every key has a "
                     "subscriber (default 2; 0 starts at once)")
     rp.add_argument("--json", action="store_true",
                     help="print the result (check report, summary, replay counts) as JSON")
-    _add_zenoh_flags(rp)
+    add_zenoh_flags(rp)
     rp.set_defaults(func=cmd_replay)
 
 
@@ -142,8 +140,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     from fleet.recording.recorder import Recorder
 
-    cfg = _load(args)
-    zconf = _zenoh_from_args(args, cfg)
+    cfg = load(args)
+    zconf = zenoh_from_args(args, cfg)
     if args.output is None:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         args.output = f"run-{stamp}.mcap"
@@ -169,9 +167,9 @@ def cmd_record(args: argparse.Namespace) -> int:
         max_bytes=args.max_size,
         max_duration_s=args.max_duration,
     )
-    err = Console(stderr=True)
+    err = console(stderr=True)
     started = time.monotonic()
-    with _stop_on_signals() as stop:
+    with stop_on_signals() as stop:
         recorder.start()
         err.print(f"[dim]fleet record:[/] recording {', '.join(recorder.keys)} into {out}",
                   highlight=False)
@@ -225,11 +223,11 @@ def _fmt(value: object) -> str:
 def _replay_check(args: argparse.Namespace) -> int:
     from fleet.recording.replay_check import check_log
 
-    cfg = _load(args) if args.config else None
+    cfg = load(args) if args.config else None
     report = check_log(args.file, cfg, config_name=args.config or "")
     if args.json:
         print(json.dumps(report.as_dict()))
-    err = Console(stderr=True)
+    err = console(stderr=True)
     if report.ticks == 0:
         raise FleetError(f"{args.file}: no complete tick to check")
     where = f"{report.robot}, {report.ticks} ticks, config: {report.config}"
@@ -266,9 +264,9 @@ def _replay_summary(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     elif args.summary:
-        Console().print(render_summary(summary))
+        console().print(render_summary(summary))
     if args.plot:
-        Console(stderr=True).print(f"fleet replay: plot written to {args.plot}",
+        console(stderr=True).print(f"fleet replay: plot written to {args.plot}",
                                    highlight=False)
     return EXIT_OK
 
@@ -280,7 +278,7 @@ def _replay_zenoh(args: argparse.Namespace, metadata: dict[str, dict[str, str]])
 
     cfg: FleetConfig | None = None
     if args.config:
-        cfg = _load(args)
+        cfg = load(args)
     else:
         toml = metadata.get("fleet", {}).get("config_toml")
         if toml:
@@ -290,7 +288,7 @@ def _replay_zenoh(args: argparse.Namespace, metadata: dict[str, dict[str, str]])
                 cfg = None
     if cfg is None:
         cfg = parse_config('[[robots]]\nid = "replay"\n', "fleet replay")
-    return _zenoh_from_args(args, cfg)
+    return zenoh_from_args(args, cfg)
 
 
 def _replay_publish(args: argparse.Namespace) -> int:
@@ -304,7 +302,7 @@ def _replay_publish(args: argparse.Namespace) -> int:
         exclude=args.exclude_regex, wait_for_subscribers_s=args.wait_for_subscribers,
         info=info,
     )
-    err = Console(stderr=True)
+    err = console(stderr=True)
     if args.start_paused or sys.stdin.isatty():
         def keys() -> None:
             # Enter toggles pause (ros2 bag play uses the space bar; a line is what a
@@ -322,7 +320,7 @@ def _replay_publish(args: argparse.Namespace) -> int:
             status.update(f"replaying {pos:7.1f} / {total:.1f} s"
                           + (" (paused, Enter to play)" if replayer.paused else ""))
 
-    with _stop_on_signals() as stop:
+    with stop_on_signals() as stop:
         try:
             if args.start_paused:
                 err.print("fleet replay: paused; press Enter to play", highlight=False)

@@ -1,9 +1,7 @@
-"""``fleet certs`` and ``fleet acl``: the parsers and commands (see :mod:`fleet.cli`).
-
-Kept apart from :mod:`fleet.cli`, as :mod:`fleet.cli.record` is, because the security
-commands are used once per fleet, not per run; the work is in :mod:`fleet.security.certs` (CA,
-certificates, passwords) and :mod:`fleet.security.acl` (Zenoh's access control). How the pieces
-fit together is ``docs/security.md``.
+"""``fleet certs`` and ``fleet acl``: setting up a fleet's security, once per fleet, not
+per run; the work is in :mod:`fleet.security.certs` (CA, certificates, passwords) and
+:mod:`fleet.security.acl` (Zenoh's access control). How the pieces fit together is
+``docs/security.md``.
 """
 
 from __future__ import annotations
@@ -12,16 +10,20 @@ import argparse
 import json
 from typing import Any
 
-from fleet.cli import EXIT_OK, _add_config, _load, _positive
+from fleet.cli.common import EXIT_OK, add_config, load, positive
 
 __all__ = ["add_parsers", "cmd_acl", "cmd_certs_init", "cmd_certs_issue", "cmd_certs_passwords"]
+
+# fleet.security.certs's CA_DAYS and IDENTITY_DAYS, for the --days defaults and help
+# texts: importing that module here would load cryptography on every start of `fleet`,
+# --help included. tests/cli/test_startup.py checks that the two agree.
+CA_DAYS = 3650
+IDENTITY_DAYS = 825
 
 
 def add_parsers(sub: Any) -> None:
     """Register ``certs`` (``init``, ``issue``, ``passwords``) and ``acl`` on ``sub``,
     the subparsers action of the ``fleet`` parser."""
-    from fleet.security.certs import CA_DAYS, IDENTITY_DAYS
-
     certs = sub.add_parser(
         "certs",
         help="a fleet CA and per-robot certificates for Zenoh TLS (or usrpwd passwords)",
@@ -44,7 +46,7 @@ def add_parsers(sub: Any) -> None:
     )
     init.add_argument("--dir", "-d", required=True, metavar="DIR",
                       help="directory for the CA's files (created if missing)")
-    init.add_argument("--days", type=_positive(int), default=CA_DAYS, metavar="N",
+    init.add_argument("--days", type=positive(int), default=CA_DAYS, metavar="N",
                       help=f"validity in days (default {CA_DAYS})")
     init.add_argument("--force", action="store_true", help="replace an existing CA")
     init.set_defaults(func=cmd_certs_init)
@@ -71,7 +73,7 @@ def add_parsers(sub: Any) -> None:
     iss.add_argument("--host", action="append", default=[], metavar="HOST",
                      help="another DNS name or IP address this identity listens on, as "
                      "others write it in their tls/HOST:PORT endpoints (repeatable)")
-    iss.add_argument("--days", type=_positive(int), default=IDENTITY_DAYS, metavar="N",
+    iss.add_argument("--days", type=positive(int), default=IDENTITY_DAYS, metavar="N",
                      help=f"validity in days (default {IDENTITY_DAYS}, at most the CA's)")
     iss.add_argument("--force", action="store_true", help="replace an existing key and "
                      "certificate of this identity")
@@ -107,7 +109,7 @@ def add_parsers(sub: Any) -> None:
         "config file (JSON5; with --json plain JSON) to give a router with -c or to "
         "paste into one; [zenoh] acl = true applies the same rules in every session.",
     )
-    _add_config(acl)
+    add_config(acl)
     acl.add_argument("--security", choices=["tls", "usrpwd"],
                      help="match subjects as under this security mode (default: [zenoh] "
                      "security)")
@@ -140,7 +142,7 @@ def cmd_certs_issue(args: argparse.Namespace) -> int:
 def cmd_certs_passwords(args: argparse.Namespace) -> int:
     from fleet.security.certs import make_passwords
 
-    cfg = _load(args)
+    cfg = load(args)
     names = [*cfg.robot_ids, *cfg.zenoh.operators, *cfg.zenoh.routers]
     got = make_passwords(args.dir, names, force=args.force)
     print(f"passwords for {', '.join(got.passwords)} in {args.dir}/<id>.pw, the dictionary "
@@ -153,7 +155,7 @@ def cmd_certs_passwords(args: argparse.Namespace) -> int:
 def cmd_acl(args: argparse.Namespace) -> int:
     from fleet.security.acl import acl_document, fleet_acl
 
-    cfg = _load(args)
+    cfg = load(args)
     source = str(args.config)
     if args.json:
         acl = fleet_acl(cfg, security=args.security, source=source)

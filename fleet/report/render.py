@@ -6,12 +6,15 @@ numbers: every renderer takes the JSON-shaped dict.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.table import Table
 
-from fleet.analysis.gain_design import Suggestion
+if TYPE_CHECKING:
+    # An annotation only: importing gain_design would put it on `fleet analyze`'s path,
+    # which renders without ever searching gains.
+    from fleet.analysis.gain_design import Suggestion
 
 
 def _num(x: Any, fmt: str = ".4g", unit: str = "") -> str:

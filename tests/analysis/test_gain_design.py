@@ -9,7 +9,7 @@ import pytest
 from fleet.analysis.gain_design import LEMMA2_SAFETY, suggest_gains
 from fleet.analysis.stability import delay_scale_margin, lemma2
 from fleet.analysis.topology import Topology
-from fleet.cli import _peak_speed_sim
+from fleet.cli.analysis import peak_speed_sim
 from fleet.config import load_config
 
 PHYSICAL = Path(__file__).resolve().parents[2] / "examples" / "paper_physical.toml"
@@ -17,7 +17,7 @@ PHYSICAL = Path(__file__).resolve().parents[2] / "examples" / "paper_physical.to
 
 def test_suggestion_beats_configured_margin_within_constraints() -> None:
     cfg = load_config(PHYSICAL)
-    s = suggest_gains(cfg, peak_speed=_peak_speed_sim)
+    s = suggest_gains(cfg, peak_speed=peak_speed_sim)
     assert s.best is not None
     assert s.best.margin > s.current.margin
     assert s.margin_gain == pytest.approx(s.best.margin / s.current.margin)
@@ -33,6 +33,6 @@ def test_suggestion_beats_configured_margin_within_constraints() -> None:
 
 def test_impossible_speed_limit_gives_no_suggestion() -> None:
     cfg = load_config(PHYSICAL)
-    s = suggest_gains(cfg, max_speed=0.01, peak_speed=_peak_speed_sim, grid=4)
+    s = suggest_gains(cfg, max_speed=0.01, peak_speed=peak_speed_sim, grid=4)
     assert s.best is None
     assert "peak speed" in s.reason

@@ -327,7 +327,7 @@ def test_fleet_ping_cli_table_json_and_a_missing_agent(
     answer (r3 has an in-link but no agent)."""
     import json
 
-    from fleet.cli import main
+    from fleet.cli.main import main
 
     imp = Impairment(delay_ms=20.0)
     with survey_pair(imp, imp) as pair:

@@ -1,0 +1,242 @@
+"""``fleet analyze`` and ``fleet sim``: a fleet.toml judged offline, by the stability
+analysis (:mod:`fleet.analysis.analyze`, gains from :mod:`fleet.analysis.gain_design`)
+and by simulation (:mod:`fleet.analysis.sim`); the reports are drawn by
+:mod:`fleet.report.render`.
+
+The gain search's helpers (:func:`peak_speed_sim`, :func:`suggestion_json`) are here
+and ``fleet ping`` (:mod:`fleet.cli.ops`) uses them too.
+"""
+
+from __future__ import annotations
+
+import argparse
+from contextlib import nullcontext
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from fleet.cli.common import (
+    EXIT_OK,
+    EXIT_UNSTABLE,
+    add_config,
+    console,
+    emit_json,
+    load,
+    non_negative,
+    positive,
+)
+
+if TYPE_CHECKING:
+    from fleet.analysis.gain_design import Suggestion
+    from fleet.config import FleetConfig
+
+__all__ = ["add_parsers", "cmd_analyze", "cmd_sim", "peak_speed_sim", "suggestion_json"]
+
+
+def add_parsers(sub: Any) -> None:
+    """Register ``analyze`` and ``sim`` on ``sub``, the ``fleet`` parser's subparsers."""
+    _add_analyze(sub)
+    _add_sim(sub)
+
+
+def _add_analyze(sub: Any) -> None:
+    an = sub.add_parser(
+        "analyze",
+        help="eigenvalues, Lemma 2, the paper's bound, exact margins, verdict for the delays",
+        description="Stability analysis of a fleet.toml: Laplacian eigenvalues, Lemma 2 "
+        "(paper and corrected), Theorem 1/2 as printed, the exact uniform-delay margin "
+        "and the exact verdict for the configured per-link delays, worst case over "
+        "zeta in [noise_floor, noise_bound]. Exit 3 when the delays are not stable.",
+    )
+    add_config(an)
+    an.add_argument("--self-delay", choices=["matched", "none"], help="override [fleet] self_delay")
+    an.add_argument(
+        "--suggest", action="store_true", help="also search gains (k1, k2) with a larger margin"
+    )
+    an.add_argument(
+        "--min-decay",
+        type=positive(float),
+        metavar="RATE",
+        help="--suggest: slowest acceptable convergence rate (1/s); default: the "
+        "configured gains' own rate",
+    )
+    an.add_argument(
+        "--max-speed",
+        type=positive(float),
+        default=1.2,
+        metavar="V",
+        help="--suggest: peak robot speed allowed in the transient (m/s, default 1.2)",
+    )
+    an.set_defaults(func=cmd_analyze)
+
+
+def _add_sim(sub: Any) -> None:
+    sm = sub.add_parser(
+        "sim",
+        help="numerical simulation of the paper's system (14)",
+        description="Simulate the fleet's consensus with per-link delays, formation "
+        "offsets and noise (method of steps). Exit 3 when it does not converge.",
+    )
+    add_config(sm)
+    sm.add_argument("--duration", type=positive(float), default=30.0, help="seconds (default 30)")
+    sm.add_argument("--dt", type=positive(float), default=1e-3, help="step, s (default 0.001)")
+    sm.add_argument(
+        "--noise",
+        choices=["none", "constant", "uniform", "gaussian"],
+        default="none",
+        help="none: zeta = 1; constant: zeta = noise_bound; uniform/gaussian: random "
+        "zeta(t) within [noise_floor, noise_bound]",
+    )
+    sm.add_argument(
+        "--measurement-noise",
+        type=non_negative,
+        default=0.0,
+        metavar="SIGMA",
+        help="Gaussian position-measurement noise, metres",
+    )
+    sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    sm.add_argument("--runs", type=positive(int), default=1, help="Monte-Carlo runs")
+    sm.add_argument("--self-delay", choices=["matched", "none"], help="override [fleet] self_delay")
+    sm.add_argument(
+        "--sampled",
+        action="store_true",
+        help="simulate the digital controller at [fleet] rate_hz with zero-order hold",
+    )
+    sm.add_argument(
+        "--delay-scale",
+        type=non_negative,
+        default=1.0,
+        metavar="S",
+        help="multiply every link delay by S (explore the margin)",
+    )
+    sm.add_argument("--plot", metavar="PNG", help="draw x(t), v(t) per robot to this file")
+    sm.set_defaults(func=cmd_sim)
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from fleet.analysis.analyze import analyze, configured_delays_stable
+    from fleet.report.render import render_analysis, render_suggestion
+
+    cfg = load(args)
+    if args.self_delay:
+        cfg = cfg.model_copy(
+            update={"fleet": cfg.fleet.model_copy(update={"self_delay": args.self_delay})}
+        )
+    err = console(stderr=True)
+    # The spinner only on a terminal: elsewhere it would draw nothing, and rich's Live
+    # machinery is not worth importing for that.
+    show = not args.json and err.is_terminal
+    with err.status("analysing", spinner="dots") if show else nullcontext():
+        report = analyze(cfg)
+    suggestion = None
+    if args.suggest and report["spanning_tree"]:
+        from fleet.analysis.gain_design import suggest_gains
+
+        with err.status("searching gains", spinner="dots") if show else nullcontext():
+            suggestion = suggest_gains(
+                cfg,
+                min_decay=args.min_decay,
+                max_speed=args.max_speed,
+                peak_speed=peak_speed_sim,
+            )
+        report["suggested_gains"] = suggestion_json(suggestion)
+    if args.json:
+        emit_json(report)
+    else:
+        out = console()
+        render_analysis(report, out, source=str(args.config))
+        if suggestion is not None:
+            render_suggestion(suggestion, out)
+    return EXIT_OK if configured_delays_stable(report) else EXIT_UNSTABLE
+
+
+def peak_speed_sim(cfg: FleetConfig) -> float:
+    """Largest robot speed in a 30 s transient at zeta = noise_bound (gain design)."""
+    import numpy as np
+
+    from fleet.analysis.sim import NoiseSpec, SimProblem, simulate
+
+    noise = NoiseSpec(mode="constant", constant=cfg.fleet.noise_bound)
+    res = simulate(SimProblem.from_config(cfg), duration=30.0, dt=2e-3, noise=noise, n_out=1500)
+    speed = np.sqrt((res.v * res.v).sum(axis=-1))
+    return float(np.nanmax(speed))
+
+
+def suggestion_json(s: Suggestion) -> dict[str, Any]:
+    """A gain suggestion as the ``suggested_gains`` object of the --json reports."""
+    from fleet.analysis.analyze import finite_or_none
+
+    def cand(c: Any) -> dict[str, Any] | None:
+        if c is None:
+            return None
+        return {
+            "k1": c.k1,
+            "k2": c.k2,
+            "delay_scale_margin": finite_or_none(c.margin),
+            "decay_rate": c.decay,
+            "peak_speed": c.peak_speed,
+        }
+
+    return {
+        "current": cand(s.current),
+        "best": cand(s.best),
+        "margin_gain": s.margin_gain,
+        "min_decay": s.min_decay,
+        "max_speed": s.max_speed,
+        "reason": s.reason,
+    }
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from fleet.analysis.sim import SimProblem, noise_from_config, simulate
+    from fleet.report.render import render_sim
+
+    cfg = load(args)
+    if args.delay_scale != 1.0:
+        cfg = cfg.scaled_delays(args.delay_scale)
+    problem = SimProblem.from_config(cfg, self_delay=args.self_delay)
+    noise = noise_from_config(cfg, args.noise, args.measurement_noise)
+    rate = cfg.fleet.rate_hz if args.sampled else None
+    err = console(stderr=True)
+    show = not args.json and err.is_terminal
+    with Progress(
+        TextColumn("simulating"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeRemainingColumn(),
+        console=err,
+        disable=not show,
+        transient=True,
+    ) as bar:
+        task = bar.add_task("sim", total=1.0)
+        result = simulate(
+            problem,
+            duration=args.duration,
+            dt=args.dt,
+            noise=noise,
+            runs=args.runs,
+            seed=args.seed,
+            sampled_rate_hz=rate,
+            progress=lambda f: bar.update(task, completed=f),
+        )
+    summary = result.summary()
+    if args.plot:
+        from fleet.report.plotting import plot_run
+
+        plot_run(result, args.plot, title=f"{Path(args.config).name}: {_sim_title(args)}")
+        summary["plot"] = str(args.plot)
+    if args.json:
+        emit_json(summary)
+    else:
+        render_sim(summary, console(), source=str(args.config))
+    return EXIT_OK if summary["converged"] else EXIT_UNSTABLE
+
+
+def _sim_title(args: argparse.Namespace) -> str:
+    bits = [f"noise {args.noise}"]
+    if args.delay_scale != 1.0:
+        bits.append(f"delays x{args.delay_scale:g}")
+    if args.sampled:
+        bits.append("sampled")
+    return ", ".join(bits)

@@ -1,0 +1,81 @@
+"""``fleet``: the parser of every command group, and the one place that turns errors
+into exit codes.
+
+Each subcommand is a ``cmd_*`` function of its group's module taking the parsed
+arguments; the work itself is in library modules (``fleet.analysis.analyze``,
+``fleet.analysis.sim``, ...) that tests call directly, and the group modules are the
+only ones that print. Building the parser imports no library module and nothing heavy
+(pydantic, rich, numpy, zenoh...): each command imports what it uses when it runs, so
+that ``fleet --help`` and the light commands start quickly. Exit codes: see
+:mod:`fleet.cli.common`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import traceback
+from collections.abc import Sequence
+from typing import Any
+
+from fleet import __version__
+from fleet.cli import analysis, ops, record, runtime, security
+from fleet.cli.common import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from fleet.errors import ConfigError, FleetError
+
+__all__ = ["build_parser", "main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that keeps its usage errors to one line (exit status 2)."""
+
+    def error(self, message: str) -> Any:  # argparse's signature returns NoReturn
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="fleet",
+        description="omnifleet: formation control of omnidirectional robots by "
+        "second-order consensus under delay and noise.",
+    )
+    parser.add_argument("--version", action="version", version=f"omnifleet {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    # In this order, the order `fleet --help` lists the commands in.
+    for group in (analysis, runtime, ops, record, security):
+        group.add_parsers(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    try:
+        code: int = args.func(args)
+        return code
+    except ConfigError as exc:
+        print(f"fleet {args.command}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except FleetError as exc:
+        print(f"fleet {args.command}: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print(f"fleet {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # A closed pipe (| head) is not an error of ours; keep stderr quiet too.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
+    except Exception as exc:  # the last line of defence: one line, not a traceback
+        if os.environ.get("FLEET_DEBUG"):
+            traceback.print_exc()
+        print(
+            f"fleet {args.command}: internal error: {type(exc).__name__}: {exc} "
+            "(rerun with FLEET_DEBUG=1 for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR

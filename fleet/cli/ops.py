@@ -1,0 +1,424 @@
+"""``fleet ping``, ``fleet monitor``, ``fleet demo`` and ``fleet router``: operating a
+fleet, by surveying and watching a running one (:mod:`fleet.net.survey`,
+:mod:`fleet.ops.ping_report`, :mod:`fleet.ops.monitor`), running a whole one on emulated
+hardware (:mod:`fleet.ops.demo`), or relaying its Zenoh traffic between hosts
+(:mod:`fleet.net.router`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+from fleet.cli.analysis import peak_speed_sim, suggestion_json
+from fleet.cli.common import (
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_UNSTABLE,
+    add_config,
+    add_zenoh_flags,
+    console,
+    emit_json,
+    load,
+    non_negative,
+    non_negative_int,
+    positive,
+    stop_on_signals,
+    zenoh_from_args,
+)
+from fleet.errors import ConfigError, FleetError
+
+__all__ = ["add_parsers", "cmd_demo", "cmd_monitor", "cmd_ping", "cmd_router"]
+
+
+def add_parsers(sub: Any) -> None:
+    """Register ``ping``, ``monitor``, ``demo`` and ``router`` on ``sub``, the ``fleet``
+    parser's subparsers."""
+    _add_ping(sub)
+    _add_monitor(sub)
+    _add_demo(sub)
+    _add_router(sub)
+
+
+def _add_ping(sub: Any) -> None:
+    pg = sub.add_parser(
+        "ping",
+        help="survey every link's delay (the paper's PING procedure), then the verdict",
+        description="Ask every agent to ping the robots whose States it uses (-n samples "
+        "per link, paced at --rate), build each link's delay tau = one-way delay + the "
+        "sender's sampling period + the receiver's processing time, and judge them as "
+        "fleet analyze does: the paper's tau_max, the exact margin, the verdict for the "
+        "measured per-link delays and its delay_scale_margin (and suggested gains when "
+        "unsafe). Joins a running fleet with the [zenoh] section, the Zenoh flags, or "
+        "--endpoints. Exit 3 when the measured delays are not stable, 1 when an agent "
+        "does not answer (named).",
+    )
+    add_config(pg)
+    pg.add_argument(
+        "-n", "--samples", type=positive(int), metavar="N",
+        help="pings per link (default: [survey] samples, 20)",
+    )
+    pg.add_argument(
+        "-w", "--warmup", type=non_negative, default=0.2, metavar="SECONDS",
+        help="pings before the measured ones, seconds (default 0.2)",
+    )
+    pg.add_argument(
+        "-s", "--size", type=non_negative_int, default=0, metavar="BYTES",
+        help="ping payload size in bytes, both ways (default: a bare ping, ~40 bytes)",
+    )
+    pg.add_argument(
+        "--rate", type=positive(float), metavar="HZ",
+        help="pings per second per link, at most 200 (default: [survey] rate_hz, 25, "
+        "lowered so that the fleet's survey sends at most 200 pings/s in all)",
+    )
+    pg.add_argument(
+        "--delay-estimate", choices=["rtt", "half_rtt", "clock"],
+        help="the one-way delay tau is built on: the whole RTT (conservative), RTT/2 "
+        "(symmetric links), or t4-t3 (externally synchronised clocks); default: "
+        "[survey] delay_estimate, rtt",
+    )
+    pg.add_argument(
+        "--timeout", type=positive(float), metavar="SECONDS",
+        help="give up on agents that have not answered by then (default: the survey's "
+        "own duration + 5 s)",
+    )
+    pg.add_argument(
+        "--no-suggest", action="store_true", help="do not search gains when unsafe"
+    )
+    add_zenoh_flags(pg, tool=True)
+    pg.set_defaults(func=cmd_ping)
+
+
+def _add_monitor(sub: Any) -> None:
+    mon = sub.add_parser(
+        "monitor",
+        help="the running fleet live: links by their share of the stability margin, "
+        "formation error, safety states",
+        description="Join a running fleet (the [zenoh] section, the Zenoh flags, or "
+        "--endpoints) and show it live on stderr: every robot's position, safety state, "
+        "arming verdict, loop jitter and when it was last heard from; every link's "
+        "effective delay tau (from its receiver's diag: largest age at use over the last "
+        "second + step time) coloured by its share of the stability margin (green < 0.7, "
+        "yellow < 1, red >= 1: the larger of the fleet's share 1/delay_scale_margin and "
+        "tau / the uniform-delay margin); the formation error from the poses; and the "
+        "verdict on the measured delays, recomputed every second. Runs until Ctrl-C "
+        "(exit 130; SIGTERM too) or for --duration seconds. --once waits until every "
+        "robot has sent two diags (the first covers the second in which the monitor "
+        "joined) and every link is measured, prints one snapshot and exits (1 naming "
+        "the silent robots or unmeasured links after --timeout). Exit 3 when the last "
+        "verdict is not stable (unknown counts as not stable), 0 otherwise.",
+    )
+    add_config(mon)
+    mon_when = mon.add_mutually_exclusive_group()
+    mon_when.add_argument(
+        "--duration", type=positive(float), metavar="SECONDS",
+        help="stop after this many seconds (default: run until Ctrl-C)",
+    )
+    mon_when.add_argument(
+        "--once", action="store_true",
+        help="wait for every robot's diags and every link's delay, print one snapshot, exit",
+    )
+    mon.add_argument(
+        "--timeout", type=positive(float), default=10.0, metavar="SECONDS",
+        help="--once: give up after this long (default 10 s)",
+    )
+    add_zenoh_flags(mon, tool=True)
+    mon.set_defaults(func=cmd_monitor)
+
+
+def _add_demo(sub: Any) -> None:
+    dm = sub.add_parser(
+        "demo",
+        help="the main job: a whole fleet on emulated hardware, live view, summary, plot",
+        description="Start the hardware emulator, a netem proxy per linked pair of robots "
+        "(the config's link delays, made real on loopback TCP) and one `fleet agent` "
+        "process per robot over Zenoh on loopback; show each robot live; at the end (or "
+        "Ctrl-C) stop everything, judge the formation on the emulator's ground truth and "
+        "write summary.json, plot.png, endpoints.json (as soon as the agents are up), "
+        "netem.json (for python -m sim_hw.netem_control), run.mcap and agents/<id>.mcap "
+        "(unless --no-record) and the logs into --out. "
+        "Default: the paper's physical experiment (four robots). Exit 3 when the fleet "
+        "did not converge (formation error >= 5 cm or velocity spread >= 2 cm/s).",
+    )
+    which = dm.add_mutually_exclusive_group()
+    which.add_argument("--config", "-C", metavar="F", help="fleet.toml to run (default: "
+                       "examples/paper_physical.toml, embedded)")
+    which.add_argument(
+        "--robots",
+        type=positive(int),
+        metavar="N",
+        help="N robots on a bidirectional ring, formation offsets on a circle, "
+        "scattered starts (seeded by --seed)",
+    )
+    dm.add_argument(
+        "--delay",
+        type=non_negative,
+        metavar="S",
+        help="with --robots: the delay of every link (s, default 0.05)",
+    )
+    dm.add_argument(
+        "--duration",
+        type=positive(float),
+        default=30.0,
+        metavar="SECONDS",
+        help="how long to run once every agent is up (default 30)",
+    )
+    dm.add_argument("--out", metavar="DIR", help="the run's directory (default runs/<date-time>)")
+    dm.add_argument(
+        "--seed", type=non_negative_int, default=0, metavar="N", help="noise seed (default 0)"
+    )
+    dm.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    dm.add_argument(
+        "--no-record",
+        action="store_true",
+        help="do not record (by default the fleet goes to DIR/run.mcap through fleet "
+        "record, and each agent's ticks to DIR/agents/<id>.mcap for fleet replay --check)",
+    )
+    dm.set_defaults(func=cmd_demo)
+
+
+def _add_router(sub: Any) -> None:
+    rt = sub.add_parser(
+        "router",
+        help="a Zenoh router in this process, for fleets spread over several hosts",
+        description="Run a Zenoh router for the fleet: agents on other hosts (or network "
+        "namespaces) join it as clients (fleet agent -m client -e tcp/ROUTER:PORT), and "
+        "so do the tools (fleet ping, monitor, record with -m client -e ...). Prints "
+        "robots as their liveliness tokens come and go; runs until Ctrl-C or SIGTERM "
+        "(exit 0). Multicast scouting is off unless --multicast-scouting.",
+    )
+    rt.add_argument("--config", "-C", required=True, metavar="F", help="fleet.toml")
+    rt.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447 "
+                    "(default: [zenoh] listen)")
+    rt.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="another router to link to (repeatable)")
+    rt.add_argument("-c", "--zenoh-config", metavar="FILE", help="a Zenoh config file (json5)")
+    rt.add_argument("--multicast-scouting", action="store_true",
+                    help="let Zenoh's multicast scouting find peers and routers")
+    rt.add_argument("--duration", type=positive(float), metavar="SECONDS",
+                    help="stop after this long (default: until Ctrl-C)")
+    rt.set_defaults(func=cmd_router)
+
+
+_SURVEY_FLAGS = {"samples": "-n/--samples", "warmup_s": "-w/--warmup", "size": "-s/--size",
+                 "rate_hz": "--rate"}
+
+
+def cmd_ping(args: argparse.Namespace) -> int:
+    import threading
+
+    from pydantic import ValidationError
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from fleet.net.bus import Bus
+    from fleet.net.survey import SurveyRequest, paced_rate, request_surveys
+    from fleet.ops.ping_report import missing_links, ping_report
+    from fleet.report.render import render_ping
+
+    cfg = load(args)
+    try:
+        request = SurveyRequest(
+            samples=args.samples or cfg.survey.samples,
+            warmup_s=args.warmup,
+            size=args.size,
+            rate_hz=args.rate or paced_rate(cfg.survey.rate_hz, len(cfg.directed_links())),
+        )
+    except ValidationError as exc:  # the survey's own bounds, named by their flag
+        bad = exc.errors(include_url=False)[0]
+        flag = _SURVEY_FLAGS.get(str(bad["loc"][0]), str(bad["loc"][0]))
+        raise ConfigError(flag, "", f"{bad['input']!r}: {bad['msg']}") from None
+    mode = args.delay_estimate or cfg.survey.delay_estimate
+    timeout = args.timeout or request.duration_s() + 5.0
+    targets = list(dict.fromkeys(d.target for d in cfg.directed_links()))
+    if not targets:
+        raise ConfigError(str(args.config), "links", "no links: there is nothing to survey")
+    err = console(stderr=True)
+    started = time.monotonic()
+    answered: list[str] = []
+    with Bus(cfg.key_prefix, None, zenoh_from_args(args, cfg)) as bus:
+        result: list[Any] = []
+        worker = threading.Thread(
+            target=lambda: result.append(
+                request_surveys(bus, targets, request, timeout, answered.append)
+            ),
+            daemon=True,
+        )
+        worker.start()
+        with Progress(
+            TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
+            console=err, transient=True, disable=args.json or not err.is_terminal,
+        ) as progress:
+            links = len(cfg.directed_links())
+            task = progress.add_task("", total=100)
+            while worker.is_alive():
+                frac = min(0.95, (time.monotonic() - started) / request.duration_s())
+                progress.update(
+                    task,
+                    completed=100 * max(frac, len(answered) / len(targets)),
+                    description=f"surveying {links} links: {len(answered)}/{len(targets)} "
+                    "robots answered",
+                )
+                worker.join(0.1)
+    answers, failures = result[0]
+    if failures:
+        why = [failures[r] for r in targets if r in failures]
+        raise FleetError("no survey from " + "; ".join(why))
+    lost = missing_links(cfg, answers)
+    if lost:
+        raise FleetError("links not measured: " + "; ".join(lost))
+    report = ping_report(cfg, answers, mode)
+    report["request"] = request.model_dump()
+    report["duration_s"] = round(time.monotonic() - started, 3)
+    suggestion = None
+    if report["stable"] is False and not args.no_suggest:
+        from fleet.analysis.gain_design import suggest_gains
+        from fleet.analysis.margin import with_delays
+
+        measured = {(r["from"], r["to"]): r["tau_s"] for r in report["links"]}
+        show = not args.json and err.is_terminal  # as the survey's progress bar
+        with err.status("searching gains", spinner="dots") if show else nullcontext():
+            suggestion = suggest_gains(with_delays(cfg, measured), peak_speed=peak_speed_sim)
+        report["suggested_gains"] = suggestion_json(suggestion)
+    if args.json:
+        emit_json(report)
+    else:
+        out = console()
+        render_ping(report, out, source=str(args.config))
+        if suggestion is not None:
+            from fleet.report.render import render_suggestion
+
+            render_suggestion(suggestion, out)
+    return EXIT_OK if report["stable"] else EXIT_UNSTABLE
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    import signal
+
+    from fleet.ops.monitor import FleetMonitor, render, wait_complete, watch
+
+    cfg = load(args)
+    zconf = zenoh_from_args(args, cfg)
+    err = console(stderr=True)
+
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM ends the monitor as Ctrl-C does
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    interrupted = False
+    try:
+        with FleetMonitor(cfg, zconf) as monitor:
+            if args.once:
+                with err.status("waiting for every robot's diag", spinner="dots") \
+                        if err.is_terminal else nullcontext():
+                    complete = wait_complete(monitor, args.timeout)
+                if not complete:
+                    silent = monitor.silent()
+                    if silent:
+                        raise FleetError(
+                            f"no diag within {args.timeout:g} s from " + ", ".join(silent)
+                        )
+                    lost = [f"{a}->{b}" for a, b in monitor.measured()[1]]
+                    if lost:
+                        raise FleetError(
+                            f"links not measured within {args.timeout:g} s: " + ", ".join(lost)
+                        )
+                    raise FleetError(f"only one diag within {args.timeout:g} s from "
+                                     + ", ".join(monitor.silent(2)))
+                snap = monitor.snapshot()
+                if not args.json:
+                    console().print(render(snap))
+            else:
+                snap, interrupted = watch(monitor, err, args.duration)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if args.json:
+        emit_json(snap)
+    if interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_OK if snap["verdict"]["stable"] is True else EXIT_UNSTABLE
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import datetime
+    import signal
+    from importlib import resources
+
+    from fleet.analysis.formation import ring_config
+    from fleet.config import parse_config
+    from fleet.ops.demo import run_demo
+
+    if args.delay is not None and args.robots is None:
+        raise ConfigError("--delay", "", "applies to --robots only; a --config file has its own")
+    if args.robots is not None:
+        try:
+            cfg = ring_config(
+                args.robots, seed=args.seed, delay_s=0.05 if args.delay is None else args.delay
+            )
+        except ValueError as exc:
+            raise ConfigError("--robots", "", str(exc)) from None
+        source = f"ring of {args.robots}"
+    elif args.config is not None:
+        cfg = load(args)
+        source = Path(args.config).name
+    else:
+        text = (resources.files("fleet") / "examples" / "paper_physical.toml").read_text()
+        cfg = parse_config(text, "paper_physical.toml (embedded)")
+        source = "paper_physical.toml"
+    if args.out is not None:
+        run_dir = Path(args.out)
+    else:
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        run_dir = Path("runs") / stamp
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FleetError(f"--out {run_dir}: exists and is not a directory; give a directory")
+
+    def on_term(signum: int, frame: object) -> None:
+        # SIGTERM ends the run as Ctrl-C does: agents first, then the emulator, summary kept
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        summary = run_demo(
+            cfg, run_dir=run_dir, duration_s=args.duration, seed=args.seed, source=source,
+            record=not args.no_record,
+        )
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if args.json:
+        print(json.dumps(summary))
+    if summary["interrupted"]:
+        return EXIT_INTERRUPTED
+    return EXIT_OK if summary["converged"] else EXIT_UNSTABLE
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from fleet.net.router import Router
+
+    cfg = load(args)
+    router = Router(
+        cfg, args.listen, args.connect, config_file=args.zenoh_config,
+        multicast_scouting=bool(args.multicast_scouting),
+    )
+    err = console(stderr=True)
+    with stop_on_signals() as stop, router:
+        info = router.info()
+        err.print(f"fleet router {info.get('zid', '?')}: listening on "
+                  f"{', '.join(router.listen)}", highlight=False)
+        known: list[str] = []
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            now = router.robots()
+            if now != known:
+                came = sorted(set(now) - set(known))
+                went = sorted(set(known) - set(now))
+                err.print(f"fleet router: robots {', '.join(now) or '-'}"
+                          + (f" (+{', '.join(came)})" if came else "")
+                          + (f" (-{', '.join(went)})" if went else ""), highlight=False)
+                known = now
+            stop.wait(0.5)
+    return EXIT_OK
