@@ -1,8 +1,10 @@
 """One control tick as a pure function of its logged inputs: what ``--check`` re-runs.
 
 The agent's step splits in two. The sensing side (devices, clocks, the fleet's start,
-the margin; :mod:`fleet.runtime.agent`) decides whether the robot may move and gathers a
-:class:`TickInput`; :class:`ControlCore` turns it into a :class:`TickOutput`::
+the margin; :mod:`fleet.runtime.loop`, its reasons :mod:`fleet.control.holds`) decides
+whether the robot may move and gathers a :class:`TickInput`; :class:`ControlCore`, built
+from the robot's :class:`~fleet.control.robot_view.RobotView`, turns it into a
+:class:`TickOutput`::
 
     TickInput  t, own estimate (x, v), heading, the in-neighbours' States on this
                robot's clock, the other robots' predicted positions, the hold reason
@@ -27,13 +29,11 @@ import math
 from dataclasses import dataclass
 from typing import Any, Final
 
-import numpy as np
-
 from fleet.config import FleetConfig
-from fleet.control.controller import ConsensusController, ControllerParams, Link, TimedState
+from fleet.control.controller import ConsensusController, TimedState
 from fleet.control.kinematics import OmniGeometry, limit_wheel_speeds3, world_to_wheels_xy
-from fleet.control.safety import Fence, guard_velocity
-from fleet.errors import FleetError
+from fleet.control.robot_view import RobotView
+from fleet.control.safety import guard_velocity
 
 __all__ = [
     "K_HEADING",
@@ -129,57 +129,25 @@ def _pair(a: Any) -> tuple[float, float]:
 
 
 class ControlCore:
-    """Robot ``robot_id``'s controller, guard and wheel mapping (module doc).
+    """The controller, guard and wheel mapping (module doc) of the robot of ``view``, on
+    a board of ``geometry`` (its INFO reply's wheel and base radius); the wheel-speed
+    limit (rad/s) follows from the wheel radius."""
 
-    ``geometry`` and ``wheel_limit`` (rad/s) come from the motor board
-    (:meth:`from_board`)."""
-
-    def __init__(
-        self, cfg: FleetConfig, robot_id: str, geometry: OmniGeometry, wheel_limit: float
-    ) -> None:
-        robots = {r.id: r for r in cfg.robots}
-        if robot_id not in robots:
-            raise FleetError(f"no robot {robot_id!r} in the config; robots: {', '.join(robots)}")
-        sf = cfg.safety
-        self.robot_id = robot_id
+    def __init__(self, view: RobotView, geometry: OmniGeometry) -> None:
+        self.view = view
+        self.robot_id = view.robot_id
         self.geometry = geometry
-        self.wheel_limit = wheel_limit
-        self.safety = sf
-        try:
-            self.fence: Fence | None = Fence.from_room(cfg.room, sf.fence_margin)
-        except ValueError as exc:
-            raise FleetError(f"[safety]: {exc}") from None
-        self.links = {
-            d.source: Link(d.weight, np.array(robots[d.source].offset))
-            for d in cfg.directed_links()
-            if d.target == robot_id
-        }
-        self.controller = ConsensusController(
-            ControllerParams(
-                k1=cfg.gains.k1,
-                k2=cfg.gains.k2,
-                offset=np.array(robots[robot_id].offset),
-                period_s=1.0 / cfg.fleet.rate_hz,
-                self_delay=cfg.fleet.self_delay,
-                max_speed=sf.max_speed,
-                max_accel=sf.max_accel,
-                max_age_s=sf.neighbour_stale_s,
-                history_s=max(1.0, 2 * sf.neighbour_stale_s),
-            ),
-            self.links,
-        )
+        self.wheel_limit = WHEEL_LIMIT_FRACTION * MAX_LINEAR_SPEED_MPS / geometry.wheel_radius_m
+        self.controller = ConsensusController(view.params, view.in_links)
 
     @classmethod
     def from_board(
         cls, cfg: FleetConfig, robot_id: str, wheel_radius_m: float, base_radius_m: float
     ) -> ControlCore:
-        """The core for a board of this wheel and base radius (its INFO reply)."""
-        return cls(
-            cfg,
-            robot_id,
-            OmniGeometry(wheel_radius_m, base_radius_m),
-            WHEEL_LIMIT_FRACTION * MAX_LINEAR_SPEED_MPS / wheel_radius_m,
-        )
+        """The core of robot ``robot_id`` of ``cfg`` (:meth:`RobotView.of
+        <fleet.control.robot_view.RobotView.of>`) for a board of this wheel and base
+        radius: what ``fleet replay --check`` rebuilds from a log's config."""
+        return cls(RobotView.of(cfg, robot_id), OmniGeometry(wheel_radius_m, base_radius_m))
 
     def tick(self, inp: TickInput) -> TickOutput:
         if inp.hold or inp.est is None:
@@ -191,9 +159,10 @@ class ControlCore:
         x0, x1, v0, v1 = inp.est
         neighbours = {j: TimedState.of_floats(*s) for j, s in inp.neighbours.items()}
         out = self.controller.step(inp.t, (x0, x1), (v0, v1), neighbours)
-        sf = self.safety
+        view = self.view
+        sf = view.safety
         guarded = guard_velocity(
-            out.v_cmd, (x0, x1), self.fence, inp.others, sf.min_separation, sf.max_accel,
+            out.v_cmd, (x0, x1), view.fence, inp.others, sf.min_separation, sf.max_accel,
             slide=SLIDE,
         )
         if guarded.actions:

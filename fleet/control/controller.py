@@ -270,13 +270,6 @@ class StepOutput:
     clamped: tuple[str, ...] = field(default=())
 
 
-def _limit_norm(vec: FloatArray, limit: float | None) -> FloatArray:
-    if limit is None:
-        return vec
-    norm = float(np.hypot(vec[0], vec[1]))
-    return vec * (limit / norm) if norm > limit else vec
-
-
 def _limit_norm_xy(a: float, b: float, limit: float | None) -> tuple[float, float]:
     if limit is None:
         return a, b

@@ -6,9 +6,9 @@ moved on by the monotonic clock), so a step of the wall clock under a running ag
 neighbour may see an offset step, hold, or feel it in its consensus law. A step can be
 injected into a running agent only from inside its process, so this runs three agents
 in threads on an in-process emulator (real ptys, real Zenoh on loopback, direct links)
-and steps r1's wall clock (``Agent._clock_offset_ns``, what ``--clock-offset-ms`` sets)
-by +5 s and then by -10 s (to -5 s). A restarted agent does read the wall clock again:
-tests/faults/test_devices_and_clocks.py covers that.
+and steps r1's wall clock (``Agent.fleet_clock.clock_offset_ns``, what
+``--clock-offset-ms`` sets) by +5 s and then by -10 s (to -5 s). A restarted agent does
+read the wall clock again: tests/faults/test_devices_and_clocks.py covers that.
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def _offsets(agents: dict[str, Agent]) -> dict[str, tuple[int, int]]:
     """Each user's estimate of r1's offset (ns) and the offset steps it has seen."""
     out = {}
     for user in USERS:
-        sync = agents[user]._clock_sync
+        sync = agents[user].peers.clock_sync
         assert sync is not None
         est = sync.estimate(JUMPED)
         assert est is not None, user
@@ -146,10 +146,11 @@ def test_a_wall_clock_step_on_a_running_robot_changes_nothing(tmp_path: Path) ->
         jumped = agents[JUMPED]
         for delta in (STEP_NS, -2 * STEP_NS):
             jumps.append(time.time())
-            wall_before = jumped.wall_ns() - time.time_ns()
-            jumped._clock_offset_ns += delta
+            wall_before = jumped.fleet_clock.wall_ns() - time.time_ns()
+            jumped.fleet_clock.clock_offset_ns += delta
             # the injection is real: this robot's wall clock did step
-            assert abs(jumped.wall_ns() - time.time_ns() - wall_before - delta) < 50_000_000
+            wall_after = jumped.fleet_clock.wall_ns() - time.time_ns()
+            assert abs(wall_after - wall_before - delta) < 50_000_000
             time.sleep(3.0)  # three ping exchanges per link at least
             now = _offsets(agents)
             for user in USERS:

@@ -26,7 +26,10 @@ from fleet.net.bus import isolated_config
 from fleet.net.messages import WireError, decode_state
 from fleet.ops.launch import free_port
 from fleet.runtime import gc_pauses
-from fleet.runtime.agent import Agent, _Loop, next_deadline, pose_due, run_together
+from fleet.runtime.agent import Agent
+from fleet.runtime.devices import close_all
+from fleet.runtime.loop import ControlLoop, next_deadline, pose_due
+from fleet.runtime.together import run_together
 from sim_hw.emulator import EmulatedRobot, FleetEmulator
 
 LOCALHOST = "127.0.0.1"
@@ -56,7 +59,7 @@ class _Fleet:
         freeze_gc: bool = False, together: bool = False,
     ) -> None:
         self.cfg = cfg
-        # together: every agent's loop on one thread (fleet.runtime.agent.run_together), one stop
+        # together: every agent's loop on one thread (fleet.runtime.together.run_together), one stop
         self.together = together
         self.emu = emu
         devices = emu.devices()
@@ -261,8 +264,8 @@ def test_agents_run_together_on_one_thread_each_in_its_slot() -> None:
         loops = {rid: a.stats.loops for rid, a in fleet.agents.items()}
         for a in fleet.agents.values():
             assert a.neighbour_states() > 10 and not a.stats.stopped
-            periods = a._periods.values()
-            assert abs(float(np.median(periods)) - a.period_s) < 0.002, periods
+            periods = a.timing.periods()
+            assert abs(float(np.median(periods)) - a.view.period_s) < 0.002, periods
         assert max(loops.values()) - min(loops.values()) <= 1, loops
     for a in fleet.agents.values():
         assert a.stats.stopped
@@ -291,10 +294,10 @@ def test_run_together_keeps_each_loops_slot_after_a_stall(
     from fleet.control.control_step import ControlCore
 
     starts: dict[str, list[float]] = {rid: [] for rid in TRIANGLE}
-    step = _Loop.step
+    step = ControlLoop.step
 
-    def recording(self: _Loop) -> None:
-        starts[self.a.robot_id].append(time.monotonic())
+    def recording(self: ControlLoop) -> None:
+        starts[self.robot_id].append(time.monotonic())
         step(self)
 
     stall = threading.Event()
@@ -306,11 +309,11 @@ def test_run_together_keeps_each_loops_slot_after_a_stall(
             time.sleep(0.07)
         return tick(self, inp)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(_Loop, "step", recording)
+    monkeypatch.setattr(ControlLoop, "step", recording)
     monkeypatch.setattr(ControlCore, "tick", stalling)
     with _fleet(TRIANGLE, shared=True, together=True) as fleet:
         assert _wait(lambda: all(not a.stats.stopped for a in fleet.agents.values()), 10.0)
-        period = fleet.agents["r1"].period_s
+        period = fleet.agents["r1"].view.period_s
         time.sleep(0.5)
         t_stall = time.monotonic()
         before = {rid: [t for t in ts if t_stall - 0.4 < t < t_stall] for rid, ts in starts.items()}
@@ -371,7 +374,7 @@ def test_a_neighbour_that_stops_stops_the_robot() -> None:
         took = time.monotonic() - t_stop
         assert r2.stats.stop_reason == "neighbour_gone:r1"
         assert r2.stats.reasons.get("neighbour_gone") == 1
-        assert r2.liveliness_lost == {"r1": 1}
+        assert r2.peers.liveliness_lost == {"r1": 1}
         print(f"r2 stopped {took:.2f} s after r1's agent was told to stop")
         assert took < 1.5  # r1's shutdown, then its token's undeclaration
 
@@ -622,9 +625,9 @@ def test_closing_goes_on_through_an_error_and_names_a_slow_step(
 ) -> None:
     """The agent's shutdown runs every closer in order even when one raises, and a slow
     shutdown is logged with its slowest step (what a killed agent's log would show)."""
-    import fleet.runtime.agent
+    import fleet.runtime.devices
 
-    monkeypatch.setattr(fleet.runtime.agent, "SLOW_STOP_S", 0.05)
+    monkeypatch.setattr(fleet.runtime.devices, "SLOW_STOP_S", 0.05)
     cfg = _config({"r1": ((0, 0), (1, 1)), "r2": ((1, 0), (2, 1))})
     # nothing is opened before run()
     agent = Agent(cfg, "r1", motor_url="/dev/null", uwb_url="/dev/null", zenoh=zenoh.Config())
@@ -638,9 +641,9 @@ def test_closing_goes_on_through_an_error_and_names_a_slow_step(
         time.sleep(0.1)
         ran.append("bus")
 
-    with caplog.at_level("INFO", logger="fleet.runtime.agent"):
-        agent._close_all(("log", broken), ("uwb tag", None), ("bus", slow),
-                         ("motor board", lambda: ran.append("motor")))
+    with caplog.at_level("INFO", logger="fleet.runtime.devices"):
+        close_all(agent.robot_id, ("log", broken), ("uwb tag", None), ("bus", slow),
+                  ("motor board", lambda: ran.append("motor")))
     assert ran == ["log", "bus", "motor"]
     assert any("closing the log failed" in r.getMessage() for r in caplog.records)
     slow_line = [r.getMessage() for r in caplog.records if "closing took" in r.getMessage()]
@@ -653,7 +656,7 @@ def test_a_board_that_answers_late_is_waited_for(caplog: pytest.LogCaptureFixtur
     board still booting; an emulator busy starting 32 robots) is waited for, with one
     warning, and the robot then drives."""
     robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (1.5, 1.5))}
-    with caplog.at_level("INFO", logger="fleet.runtime.agent"), _fleet(
+    with caplog.at_level("INFO", logger="fleet.runtime.devices"), _fleet(
         robots, before_start=lambda emu: emu.boards["r1"].freeze()
     ) as fleet:
         time.sleep(1.5)

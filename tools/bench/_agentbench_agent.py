@@ -4,7 +4,7 @@
         --listen tcp/127.0.0.1:P [--connect tcp/127.0.0.1:Q ...] \
         [--raw-listen EP --raw-connect EP ... --raw-rate HZ] [--duration S]
 
-It does what ``fleet agent`` does (``fleet.cli.cmd_agent``: same Zenoh settings with
+It does what ``fleet agent`` does (``fleet.cli.runtime.cmd_agent``: same Zenoh settings with
 multicast and gossip scouting off, SIGINT/SIGTERM set the stop event), with two
 additions for the benchmarks:
 
@@ -118,13 +118,13 @@ def _reset_agent(agent: Agent) -> None:
 
 
 class StateTap:
-    """Wraps ``agent._on_state`` (before the agent subscribes: it subscribes the bound
+    """Wraps ``agent.peers.on_state`` (before the agent subscribes: it subscribes the bound
     attribute when it opens) to record the same-clock latency of every State."""
 
     def __init__(self, agent: Agent) -> None:
         self._lock = threading.Lock()
         self.samples: dict[str, list[float]] = {}
-        inner = agent._on_state
+        inner = agent.peers.on_state
 
         def tapped(state: State) -> None:
             rx = time.time_ns()
@@ -132,7 +132,7 @@ class StateTap:
                 self.samples.setdefault(state.id, []).append((rx - state.t_ns) / 1e6)
             inner(state)
 
-        agent._on_state = tapped  # type: ignore[method-assign]
+        agent.peers.on_state = tapped  # type: ignore[method-assign]
 
     def reset(self) -> None:
         with self._lock:

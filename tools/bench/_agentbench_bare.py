@@ -6,7 +6,7 @@ It opens one session wired like an agent (its own listen port, connected to ever
 process started before it, multicast and gossip scouting off), declares a publisher on
 ``agentbench/bare/<N>`` and a subscriber on ``agentbench/bare/*`` whose callback only
 counts (so the traffic is the agents': everyone gets everyone's sample each tick), and
-runs the agent's schedule (fleet.runtime.agent ``_Loop.run``: monotonic deadlines, a missed one
+runs the agent's schedule (fleet.runtime.loop ``ControlLoop.run``: monotonic deadlines, a missed one
 is counted and skipped) doing nothing per tick but publishing 76 bytes
 (``--subscribe-to`` limits the subscriptions to the given processes' keys,
 ``--no-subscribe`` drops them). It records the time between tick starts. SIGUSR1
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         loops += 1
         next_t += period
         now = time.monotonic()
-        if next_t <= now:  # skipped on the loop's own grid, as fleet.runtime.agent.next_deadline
+        if next_t <= now:  # skipped on the loop's own grid, as fleet.runtime.loop.next_deadline
             overruns += 1
             next_t += (math.floor((now - next_t) / period) + 1) * period
         stop.wait(next_t - now)

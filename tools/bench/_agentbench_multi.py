@@ -19,7 +19,7 @@ process, Zenoh's and the serial readers' included, ``SCHED_FIFO`` at P (the loop
 emulator or another process's normal threads. ``--states-at-tick``: the agents take
 their neighbours' States from a ring at each tick (``Agent(states_at_tick=True)``).
 ``--one-thread``: the K loops on one thread, one after another each period
-(:func:`fleet.runtime.agent.run_together`).
+(:func:`fleet.runtime.together.run_together`).
 
 SIGUSR1 clears every agent's timing records (``Agent.reset_timing``) from a helper
 thread; SIGINT/SIGTERM stop them all. At exit one JSON line on stdout:
@@ -40,10 +40,11 @@ import _thread_cpu
 import zenoh
 from _worker_signals import worker_signals
 
-import fleet.runtime.agent
+import fleet.runtime.loop
 from fleet.config import load_config
 from fleet.net.bus import isolated_config
-from fleet.runtime.agent import Agent, run_together
+from fleet.runtime.agent import Agent
+from fleet.runtime.together import run_together
 
 
 def _restart_grid(due: float, now: float, period_s: float) -> tuple[float, bool]:
@@ -65,12 +66,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--states-at-tick", action="store_true", help="Agent(states_at_tick=True)")
     p.add_argument("--no-gc-freeze", action="store_true", help="Agent(freeze_gc=False)")
     p.add_argument("--one-thread", action="store_true",
-                   help="all the loops on one thread (fleet.runtime.agent.run_together)")
+                   help="all the loops on one thread (fleet.runtime.together.run_together)")
     p.add_argument("--overrun-restarts-grid", action="store_true",
                    help="the loops' overrun rule before 2026-12-15, for comparison")
     args = p.parse_args(argv)
     if args.overrun_restarts_grid:
-        fleet.runtime.agent.next_deadline = _restart_grid
+        fleet.runtime.loop.next_deadline = _restart_grid
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
     if args.threads_rt:

@@ -589,7 +589,7 @@ def main(argv: list[str] | None = None) -> int:
         help="agents per worker process (comma list; 1: one process per agent, as the "
         "demo runs them; K > 1: tools/bench/_agentbench_multi.py, K agents on threads, "
         "each with its own Zenoh session; Ks: the K sharing one session; Kt: the K loops "
-        "on one thread, one after another each period, fleet.runtime.agent.run_together)",
+        "on one thread, one after another each period, fleet.runtime.together.run_together)",
     )
     _row_list(p, "--rt-priority", _ints, 0, "P,...",
               "the agents' loop threads' SCHED_FIFO priority (fleet agent --rt-priority; "
@@ -617,7 +617,7 @@ def main(argv: list[str] | None = None) -> int:
               "hardware is never late for the agents")
     _row_list(p, "--overrun", _overrun_rules, "grid", "grid,restart",
               "K > 1 rows: after a missed deadline the loop keeps its grid (grid, "
-              "fleet.runtime.agent.next_deadline) or restarts it where the step ended (restart, "
+              "fleet.runtime.loop.next_deadline) or restarts it where the step ended (restart, "
               "the rule before 2026-12-15)")
     _row_list(p, "--emulator-shards", _ints, 1, "K,...",
               "the robots' boards and tags served by K fleet emulate processes, a block "

@@ -1,0 +1,114 @@
+"""Why a robot holds (wheels at zero), and which reason wins when several do.
+
+A hold reason is a short name, and for a neighbour's reason ``name:<neighbour id>``;
+the agent counts holds by the part before ``:`` and sends the whole reason in its diag.
+The agent checks, each tick and in this order (the first that holds wins):
+
+1. the motor board (:func:`motor_hold`): its link is lost (``motor_lost``), its e-stop
+   is engaged (``estop``; only an operator releases it), or its encoder reports are
+   older than ``[safety] motor_stale_s`` (``motor_stale``);
+2. the robot's own sensing and its in-neighbours (:func:`sensing_hold`): no position
+   yet (``no_position``), a last UWB reading older than ``uwb_stale_s``
+   (``uwb_stale``), an in-neighbour whose clock offset is not known yet
+   (``clock_sync``), whose liveliness token went (``neighbour_gone``: its agent
+   stopped or crashed), whose State is older than ``neighbour_stale_s``
+   (``neighbour_stale``) or too far in our future (``clock_sync`` again: an offset that
+   cannot be right yet);
+3. the delay margin under ``[safety] arming = "strict"`` (``margin:...``,
+   :mod:`fleet.runtime.arming`);
+4. until the robot has first moved, ``start_together``: some robot of the fleet has
+   not reported itself ready (``waiting_for_fleet``), or the start the fleet agreed on
+   has not come (``starting``).
+
+A robot is *ready* (its States say so) when nothing of 1-3 holds it. The functions here
+are pure: the agent gathers their inputs (:mod:`fleet.runtime.loop`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from typing import Final
+
+from fleet.config import SafetySection
+from fleet.control.control_step import NO_POSITION
+
+__all__ = [
+    "CLOCK_SYNC",
+    "ESTOP",
+    "FUTURE_TOL_S",
+    "MOTOR_LOST",
+    "MOTOR_STALE",
+    "NEIGHBOUR_GONE",
+    "NEIGHBOUR_STALE",
+    "STARTING",
+    "UWB_STALE",
+    "WAITING_FOR_FLEET",
+    "motor_hold",
+    "sensing_hold",
+]
+
+ESTOP: Final = "estop"
+MOTOR_LOST: Final = "motor_lost"
+MOTOR_STALE: Final = "motor_stale"
+UWB_STALE: Final = "uwb_stale"
+CLOCK_SYNC: Final = "clock_sync"
+NEIGHBOUR_STALE: Final = "neighbour_stale"
+NEIGHBOUR_GONE: Final = "neighbour_gone"  # its liveliness token went: the agent stopped or crashed
+WAITING_FOR_FLEET: Final = "waiting_for_fleet"
+STARTING: Final = "starting"  # the fleet is ready; the agreed start time has not come yet
+# A neighbour's State stamped further ahead of our clock than this has an offset that
+# cannot be right yet (its clock stepped, or it restarted on another): not extrapolated.
+FUTURE_TOL_S: Final = 0.1
+
+
+def motor_hold(
+    now: float,
+    safety: SafetySection,
+    *,
+    connected: bool,
+    estopped: bool,
+    encoder_t: float | None,
+) -> str:
+    """The motor board's reason to hold at ``now`` (monotonic s), or ``""``:
+    ``connected`` false when the link is down or the last write failed; ``encoder_t``
+    the host time (s) of the last encoder report, None before the first."""
+    if not connected:
+        return MOTOR_LOST
+    if estopped:
+        return ESTOP
+    if encoder_t is None or now - encoder_t > safety.motor_stale_s:
+        return MOTOR_STALE
+    return ""
+
+
+def sensing_hold(
+    now: float,
+    safety: SafetySection,
+    *,
+    positioned: bool,
+    uwb_t: float | None,
+    in_links: Iterable[str],
+    neighbours: Mapping[str, tuple[float, float, float, float, float]],
+    unsynced: str | None,
+    gone: Callable[[str], bool],
+) -> str:
+    """The reason to hold of step 2 (module doc) at ``now``, or ``""``: ``positioned``,
+    the estimator has a position; ``uwb_t``, the time (s) of the last UWB reading (None:
+    none yet); ``neighbours``, the in-neighbours' latest States as ``(t, x0, x1, v0,
+    v1)`` with t on our monotonic clock; ``unsynced``, the first in-neighbour with a
+    State but no clock offset yet; ``gone``, whether a robot's liveliness token went."""
+    if not positioned:
+        return NO_POSITION
+    if uwb_t is None or now - uwb_t > safety.uwb_stale_s:
+        return UWB_STALE
+    if unsynced is not None:
+        return f"{CLOCK_SYNC}:{unsynced}"
+    for j in in_links:
+        if gone(j):
+            return f"{NEIGHBOUR_GONE}:{j}"
+        s = neighbours.get(j)
+        if s is None or now - s[0] > safety.neighbour_stale_s:
+            return f"{NEIGHBOUR_STALE}:{j}"
+        if s[0] - now > FUTURE_TOL_S:
+            return f"{CLOCK_SYNC}:{j}"
+    return ""
