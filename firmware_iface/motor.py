@@ -75,6 +75,7 @@ from firmware_iface.motor_messages import (
     TimeSyncResponse,
     from_frame,
 )
+from firmware_iface.threads import ThreadRunner, stop_all
 
 __all__ = ["BAUDRATE", "MotorBoard", "Received", "TimeSync"]
 
@@ -186,14 +187,29 @@ class MotorBoard:
         self._connected = True
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
-        self._threads = [threading.Thread(target=self._read_loop, name=f"motor-rx {url}")]
+        # Both stop on _closed, which the requests' waits watch too.
+        self._threads = [
+            ThreadRunner(
+                f"motor-rx {url}",
+                self._read_loop,
+                stop_event=self._closed,
+                wake=self._wake_reader,
+                what=f"{url}: motor board reader",
+                logger=_log,
+            )
+        ]
         if heartbeat_s is not None:
             self._threads.append(
-                threading.Thread(target=self._heartbeat_loop, name=f"motor-hb {url}")
+                ThreadRunner(
+                    f"motor-hb {url}",
+                    self._heartbeat_loop,
+                    stop_event=self._closed,
+                    what=f"{url}: motor board heartbeat",
+                    logger=_log,
+                )
             )
-        for t in self._threads:
-            t.daemon = True
-            t.start()
+        for runner in self._threads:
+            runner.start()
 
     # ------------------------------------------------------------- lifecycle
 
@@ -213,23 +229,23 @@ class MotorBoard:
         return port
 
     def close(self) -> None:
-        """Stop every thread and close the port (idempotent)."""
+        """Stop every thread and close the port (idempotent); re-raises a thread's crash
+        once the port is closed."""
         if self._closed.is_set():
             return
         self._closed.set()
-        with contextlib.suppress(OSError):
-            os.write(self._wake_w, b"x")
         with self._cond:
             self._cond.notify_all()
-        for t in self._threads:
-            t.join(2.0)
-        with self._write_lock:
-            port, self._port = self._port, None
-        self._close_port(port)
-        with self._cond:
-            self._connected = False
-        for fd in (self._wake_r, self._wake_w):
-            os.close(fd)
+        try:
+            stop_all(self._threads, 2.0)
+        finally:
+            with self._write_lock:
+                port, self._port = self._port, None
+            self._close_port(port)
+            with self._cond:
+                self._connected = False
+            for fd in (self._wake_r, self._wake_w):
+                os.close(fd)
 
     def __enter__(self) -> Self:
         return self

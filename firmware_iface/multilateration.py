@@ -43,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_iface.errors import FirmwareError
-from firmware_iface.uwb import LocationReport
+from firmware_iface.uwb_tlv import LocationReport
 
 __all__ = [
     "ConfiguredAnchor",

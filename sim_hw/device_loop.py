@@ -43,8 +43,9 @@ import threading
 import time
 from typing import Any
 
+from firmware_iface.threads import ThreadRunner
 from sim_hw.pty_device import PtyDevice
-from sim_hw.world import RealtimeSchedule, ThreadRunner, World
+from sim_hw.world import RealtimeSchedule, World
 
 __all__ = ["DeviceLoop"]
 

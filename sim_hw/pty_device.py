@@ -37,12 +37,9 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, ClassVar, Generic, Self, TypeVar
+from typing import Any, ClassVar, Generic, Protocol, Self, TypeVar
 
-if TYPE_CHECKING:
-    from sim_hw.device_loop import DeviceLoop
-
-__all__ = ["ByteFaults", "PtyDevice", "PtyNames"]
+__all__ = ["ByteFaults", "DeviceServer", "PtyDevice", "PtyNames"]
 
 
 @dataclass(frozen=True)
@@ -90,6 +87,28 @@ class PtyNames:
     output: str  # what it sends: the counters are {output}_sent, _dropped, _corrupted
 
 
+class DeviceServer(Protocol):
+    """What a device needs of a loop that serves it and others from one thread
+    (:class:`sim_hw.device_loop.DeviceLoop`); said here so that the device module does
+    not import the loop, which imports it."""
+
+    @property
+    def running(self) -> bool:
+        """Whether the loop's thread is alive."""
+
+    def add(self, device: PtyDevice[Any]) -> None:
+        """Serve ``device`` from now on."""
+
+    def serves(self, device: PtyDevice[Any]) -> bool:
+        """Whether ``device`` is on the loop."""
+
+    def discard(self, device: PtyDevice[Any]) -> None:
+        """Let go of ``device`` while the loop is not running."""
+
+    def wake(self) -> None:
+        """Make the loop run its devices' queued operations now."""
+
+
 class PtyDevice(Generic[F]):
     """An emulated device behind a pty; clients open :attr:`path` (a stable symlink)."""
 
@@ -115,7 +134,7 @@ class PtyDevice(Generic[F]):
         self.pty_path: str | None = None
         self._wake_r, self._wake_w = -1, -1
         self._thread: threading.Thread | None = None
-        self._loop: DeviceLoop | None = None
+        self._loop: DeviceServer | None = None
         # Bumped at every plug and unplug: a shared loop re-registers the new master.
         self.plug_generation = 0
 
@@ -128,7 +147,7 @@ class PtyDevice(Generic[F]):
             raise RuntimeError(f"the emulated {self._names.what} has no device path before start()")
         return str(self._dir / self._name)
 
-    def serve_on(self, loop: DeviceLoop) -> Self:
+    def serve_on(self, loop: DeviceServer) -> Self:
         """Be served by ``loop`` (one thread for many devices) instead of a thread of its own.
 
         Call before :meth:`start`.

@@ -1,7 +1,7 @@
 """An emulated Qorvo/Decawave DWM1001 tag behind a real pseudo-terminal.
 
 The tag answers the UART generic (TLV) API byte for byte as
-:mod:`firmware_iface.uwb` documents it: ``dwm_pos_get``, ``dwm_loc_get`` (tag mode,
+:mod:`firmware_iface.uwb_tlv` documents it: ``dwm_pos_get``, ``dwm_loc_get`` (tag mode,
 0x49 with anchor positions), ``dwm_upd_rate_set`` and ``dwm_upd_rate_get``; any
 other command gets the status TLV with code 1.
 
@@ -48,7 +48,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_iface.multilateration import multilaterate
-from firmware_iface.uwb import (
+from firmware_iface.uwb_tlv import (
     RATE_MAX_UNITS,
     RATE_MIN_UNITS,
     AnchorRange,

@@ -63,18 +63,17 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Self
 
 import numpy as np
 import numpy.typing as npt
+
+from firmware_iface.threads import ThreadRunner
 
 __all__ = [
     "DEFAULT_ANCHORS",
     "WHEEL_ANGLES_RAD",
     "RealtimeSchedule",
     "RobotState",
-    "ThreadRunner",
     "World",
     "WorldClock",
     "WorldConfig",
@@ -607,80 +606,6 @@ def check_rate(rate_hz: float, speed: float) -> None:
         raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
     if math.isnan(speed) or speed <= 0.0:
         raise ValueError(f"speed must be > 0, got {speed!r}")
-
-
-class ThreadRunner:
-    """What runs on one daemon thread of its own: ``start()`` once, ``stop()`` sets the
-    stop event, joins the thread and re-raises whatever ``_run`` raised (logged when it
-    happened), so a crash is not silently lost; a context manager. Subclasses give
-    ``_run`` and may hook ``_starting`` (before the thread), ``_wake`` (to cut a wait
-    short) and ``_stopped`` (after the join)."""
-
-    _what = "thread"  # for the log and the timeout's message
-
-    def __init__(self, thread_name: str) -> None:
-        self._thread_name = thread_name
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
-
-    @property
-    def running(self) -> bool:
-        """True while the thread is alive."""
-        return self._thread is not None and self._thread.is_alive()
-
-    def start(self) -> Self:
-        """Start the thread; it runs once."""
-        if self._thread is not None:
-            raise RuntimeError(f"{type(self).__name__} already started")
-        self._starting()
-        self._thread = threading.Thread(target=self._main, name=self._thread_name, daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self, timeout: float | None = 5.0) -> None:
-        """Stop and join the thread; re-raise its error, if any."""
-        self._stop.set()
-        if self._thread is not None:
-            self._wake()
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                raise TimeoutError(f"{self._what} did not stop within {timeout} s")
-        self._stopped()
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
-
-    def _main(self) -> None:
-        try:
-            self._run()
-        except BaseException as exc:  # handed to stop(), the thread has no other outlet
-            log = logging.getLogger(type(self).__module__)
-            log.exception("%s stopped by an error", self._what)
-            self._error = exc
-
-    def _run(self) -> None:
-        raise NotImplementedError
-
-    def _starting(self) -> None:
-        pass
-
-    def _wake(self) -> None:
-        pass
-
-    def _stopped(self) -> None:
-        pass
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
 
 class RealtimeSchedule:

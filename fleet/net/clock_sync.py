@@ -11,12 +11,15 @@ on a thread of its own so the control loop never waits on the network.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+
+from firmware_iface.threads import ThreadRunner, stop_all
 
 __all__ = ["ClockSync", "OffsetEstimate", "OffsetFilter", "wall_minus_monotonic_ns"]
 
@@ -121,25 +124,32 @@ class ClockSync:
         # agent reads it for every State it receives, without taking the lock
         self._offsets: dict[str, int] = {}
         self.failures = dict.fromkeys(self.peers, 0)
+        # shared by the peers' threads, and watched by poll_once
         self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-
-    def start(self) -> ClockSync:
         # One thread per peer: a peer that does not answer (or a slow link, whose round
         # trip is most of the timeout) must not delay the others' exchanges.
-        for peer in self.peers:
-            t = threading.Thread(
-                target=self._run, args=(peer,), name=f"clock-sync-{peer}", daemon=True
+        self._threads = [
+            ThreadRunner(
+                f"clock-sync-{peer}",
+                functools.partial(self._run, peer),
+                stop_event=self._stop,
+                what=f"clock sync with {peer}",
+                logger=log,
             )
-            t.start()
-            self._threads.append(t)
+            for peer in self.peers
+        ]
+
+    def start(self) -> ClockSync:
+        for runner in self._threads:
+            runner.start()
         return self
 
     def stop(self, wait: bool = True) -> None:
-        """Stop the exchanges; ``wait``: for the threads (each within a ping's timeout)."""
+        """Stop the exchanges; ``wait``: for the threads (each within a ping's timeout),
+        re-raising a thread's crash."""
         self._stop.set()
-        for t in self._threads if wait else ():
-            t.join(self.timeout_s + 1.0)
+        if wait:
+            stop_all(self._threads, self.timeout_s + 1.0)
 
     def estimate(self, peer: str) -> OffsetEstimate | None:
         with self._lock:

@@ -188,6 +188,7 @@ class SurveyResponder:
             query.reply_err(f"{self.robot_id}: a survey is already running; ask again later")
             query.drop()  # type: ignore[no-untyped-call]  # unannotated in the stub
             return
+        # Not a ThreadRunner: a short-lived worker per request, whose errors go to the asker.
         self._worker = threading.Thread(
             target=self._run, args=(query, request), name=f"survey-{self.robot_id}", daemon=True
         )

@@ -62,6 +62,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
+from firmware_iface.threads import ThreadRunner
 from fleet.analysis.formation import formation_error, velocity_spread
 from fleet.config import FleetConfig
 from fleet.net.bus import Bus
@@ -189,8 +190,9 @@ class FleetMonitor:
         self._counts: dict[str, int] = {}  # diags accepted per robot
         self._verdict = _Verdict()
         self.verdicts = 0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._runner = ThreadRunner(
+            "fleet-monitor", self._run, what="monitor verdict thread", logger=log
+        )
         self.started_mono = clock()
 
     # -- lifecycle ---------------------------------------------------------------------
@@ -206,18 +208,17 @@ class FleetMonitor:
             self.stop()
             raise
         self.started_mono = self._clock()
-        self._thread = threading.Thread(target=self._run, name="fleet-monitor", daemon=True)
-        self._thread.start()
+        self._runner.start()
         return self
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=10.0)
-            self._thread = None
-        if self._own_bus and self._bus is not None:
-            self._bus.close()
-            self._bus = None
+        """End the verdict thread (re-raising its crash) and close the bus it opened."""
+        try:
+            self._runner.stop(10.0)
+        finally:
+            if self._own_bus and self._bus is not None:
+                self._bus.close()
+                self._bus = None
 
     def __enter__(self) -> Self:
         return self.start()
@@ -346,7 +347,7 @@ class FleetMonitor:
 
     def _run(self) -> None:
         last = -math.inf
-        while not self._stop.wait(0.1):
+        while not self._runner.stop_event.wait(0.1):
             now = self._clock()
             with self._lock:
                 waiting = bool(self._verdict.unmeasured) or self._verdict.computed_mono is None

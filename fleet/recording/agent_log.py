@@ -22,6 +22,7 @@ import threading
 from pathlib import Path
 from typing import Any, Final
 
+from firmware_iface.threads import ThreadRunner
 from fleet import __version__
 from fleet.config import FleetConfig, to_toml
 from fleet.control.control_step import TickInput, TickOutput
@@ -73,9 +74,10 @@ class AgentLog:
         self.error: RecordError | None = None
         self._lock = threading.Lock()
         self._pending: list[tuple[TickInput, TickOutput, int]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"log-{robot}", daemon=True)
-        self._thread.start()
+        self._runner = ThreadRunner(
+            f"log-{robot}", self._run, what=f"agent log writer of {robot}", logger=log
+        )
+        self._runner.start()  # after the assignment: the thread reads its stop event
 
     def write(self, inp: TickInput, out: TickOutput, log_ns: int) -> None:
         """Queue one tick (called by the loop; never blocks on the disk)."""
@@ -87,21 +89,23 @@ class AgentLog:
 
     def close(self) -> None:
         """Write what is queued, then the summary; logs (does not raise) a write error,
-        since the agent is stopping the robot when this runs."""
-        self._stop.set()
-        self._thread.join()
-        if self.error is None:
-            try:
-                self._sink.close({"agent_log": {"ticks": self.written, "drops": self.drops}})
-            except RecordError as exc:
-                self.error = exc
-        if self.error is not None:
-            log.error("agent log: %s", self.error)
+        since the agent is stopping the robot when this runs; a crash of the writer is
+        re-raised once the file is finished."""
+        try:
+            self._runner.stop(timeout=None)
+        finally:
+            if self.error is None:
+                try:
+                    self._sink.close({"agent_log": {"ticks": self.written, "drops": self.drops}})
+                except RecordError as exc:
+                    self.error = exc
+            if self.error is not None:
+                log.error("agent log: %s", self.error)
 
     def _run(self) -> None:
         sink = self._sink
         while True:
-            stopping = self._stop.is_set()
+            stopping = self._runner.stop_event.is_set()
             with self._lock:
                 batch, self._pending = self._pending, []
             try:
@@ -116,4 +120,4 @@ class AgentLog:
                 return
             if stopping:
                 return
-            self._stop.wait(BATCH_S)
+            self._runner.stop_event.wait(BATCH_S)

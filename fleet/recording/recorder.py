@@ -32,6 +32,7 @@ from typing import Any, Final
 import msgpack
 import zenoh
 
+from firmware_iface.threads import ThreadRunner
 from fleet.analysis.topology import Topology
 from fleet.config import FleetConfig, to_toml
 from fleet.errors import FleetError
@@ -213,9 +214,11 @@ class Recorder:
         self._lock = threading.Lock()
         self._pending: list[tuple[str, bytes, int]] = []
         self._alive_pending: list[tuple[str, bool, int]] = []
+        # the writer sleeps on _wake between batches; a stop sets it to flush at once
         self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._runner = ThreadRunner(
+            "recorder", self._run, wake=self._wake.set, what="recorder writer", logger=log
+        )
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._sink: McapSink | None = None
@@ -246,8 +249,7 @@ class Recorder:
             zenoh.handlers.Callback(self._on_alive, indirect=False),
             history=True,
         ))
-        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
-        self._thread.start()
+        self._runner.start()
         return self
 
     def stop(self) -> RecorderStats:
@@ -261,11 +263,7 @@ class Recorder:
         if self._session is not None:
             self._session.close()  # type: ignore[no-untyped-call]
             self._session = None
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
+        self._runner.stop(timeout=None)
         if self.error is not None:
             raise self.error
         return self.stats
@@ -306,7 +304,7 @@ class Recorder:
     def _run(self) -> None:
         try:
             while True:
-                stopping = self._stop.is_set()
+                stopping = self._runner.stop_event.is_set()
                 with self._lock:
                     batch, self._pending = self._pending, []
                     alive, self._alive_pending = self._alive_pending, []

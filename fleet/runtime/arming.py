@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from typing import Any, Literal
 
+from firmware_iface.threads import ThreadRunner
 from fleet.config import FleetConfig
 from fleet.runtime.procs import worker_init
 
@@ -126,8 +127,7 @@ class MarginWatch:
         # worst recent delay, which moves far less than each second's worst
         self._tau: dict[tuple[str, str], collections.deque[tuple[float, float]]] = {}
         self._verdict: MarginVerdict | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._runner = ThreadRunner("margin-watch", self._run, what="margin watch", logger=log)
         self._pool: ProcessPoolExecutor | None = None
         self.computed = 0
 
@@ -168,19 +168,20 @@ class MarginWatch:
         )
         # the worker imports numpy and the analysis now, while the fleet gets ready
         self._pool.submit(_verdict_job, self.cfg, {})
-        self._thread = threading.Thread(target=self._run, name="margin-watch", daemon=True)
-        self._thread.start()
+        self._runner.start()
         return self
 
     def stop(self, wait: bool = True) -> None:
-        """Stop checking; ``wait``: for the thread, and let the worker process go."""
-        self._stop.set()
+        """Stop checking; ``wait``: for the thread (re-raising its crash), and let the
+        worker process go."""
         if not wait:
+            self._runner.request_stop()
             return
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        try:
+            self._runner.stop(5.0)
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=False, cancel_futures=True)
 
     def current_delays(self) -> tuple[dict[tuple[str, str], float], tuple[tuple[str, str], ...]]:
         """The rounded-up fresh delays, and the links without a fresh measurement."""
@@ -212,7 +213,7 @@ class MarginWatch:
         pending: Future[tuple[bool, float]] | None = None
         pending_for: dict[tuple[str, str], float] = {}
         last_start = -math.inf
-        while not self._stop.wait(0.2):
+        while not self._runner.stop_event.wait(0.2):
             delays, missing = self.current_delays()
             if missing:
                 self._publish(MarginVerdict(None, None, delays, missing))

@@ -11,7 +11,7 @@ from firmware_iface.multilateration import (
     multilaterate_configured,
     multilaterate_report,
 )
-from firmware_iface.uwb import AnchorRange, LocationReport, Position
+from firmware_iface.uwb_tlv import AnchorRange, LocationReport, Position
 from fleet.config import parse_config, to_toml
 from fleet.errors import ConfigError
 

@@ -24,15 +24,14 @@ from firmware_iface.multilateration import (
     multilaterate,
     multilaterate_report,
 )
-from firmware_iface.uwb import (
+from firmware_iface.uwb import UwbPoller, UwbTag
+from firmware_iface.uwb_tlv import (
     AnchorRange,
     ErrorCode,
     LocationReport,
     Position,
     TlvType,
     UpdateRate,
-    UwbPoller,
-    UwbTag,
     decode_response,
     decode_tlv,
     encode_loc_get,

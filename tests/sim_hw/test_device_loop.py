@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from firmware_iface.motor import MotorBoard
-from firmware_iface.uwb import Tlv, UwbTag
+from firmware_iface.uwb import UwbTag
+from firmware_iface.uwb_tlv import Tlv
 from sim_hw.device_loop import DeviceLoop
 from sim_hw.motor_board import EmulatedMotorBoard
 from sim_hw.uwb_tag import EmulatedUwbTag

@@ -19,7 +19,8 @@ import numpy.typing as npt
 import pytest
 
 from firmware_iface.motor import MotorBoard
-from firmware_iface.uwb import Position, UwbTag
+from firmware_iface.uwb import UwbTag
+from firmware_iface.uwb_tlv import Position
 from sim_hw.emulator import (
     DeviceKind,
     EmulatedRobot,

@@ -58,7 +58,7 @@ from firmware_iface.motor_messages import (
     Setpoint,
     encode_message,
 )
-from firmware_iface.uwb import encode_pos_get
+from firmware_iface.uwb_tlv import encode_pos_get
 from sim_hw.emulator import SERVING_MODES
 
 WATCHDOG_MS = 300
