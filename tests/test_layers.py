@@ -20,7 +20,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("sim_hw",),  # beside fleet, not under it: see SIM_HW_USERS
     ("fleet", "fleet.errors"),  # the package face (__version__) and the exception tree
     ("fleet.config",),
-    ("fleet.analysis", "fleet.control"),
+    ("fleet.control",),
+    ("fleet.analysis",),  # models the control code, so it sits above it
     ("fleet.report", "fleet.security"),
     ("fleet.net",),
     ("fleet.recording",),

@@ -24,7 +24,7 @@ from fleet.config import load_config
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 # eq. (34) exactly as printed (blank entries are 0): not a Laplacian
 EQ34_PRINTED = np.array([[2, -1, 0, 0], [-1, 1, -1, 0], [0, -1, 2, 0], [-1, 0, -1, 1]], dtype=float)

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -782,15 +782,3 @@ def delay_verdict(
         self_delay=self_delay,
         samples=tuple((z, r.real) for z, r in samples),
     )
-
-
-def rightmost_at_scales(
-    topo: Topology,
-    k1: float,
-    k2: float,
-    zeta: float,
-    scales: Sequence[float],
-    self_delay: SelfDelay = "matched",
-) -> list[float]:
-    """Rightmost real part at each delay scale (for plots and tests)."""
-    return [char_system(topo, k1, k2, zeta, self_delay, scale=s).rightmost().real for s in scales]
