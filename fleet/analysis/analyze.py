@@ -1,14 +1,21 @@
 """`fleet analyze`: everything the math says about one fleet.toml, as one report.
 
-The report is a plain dict shaped as DESIGN.md's ``--json`` contract (more keys may
-be added, the listed ones never change meaning); :mod:`fleet.cli` prints it as JSON
+The report is a plain dict shaped as docs/reference.md's ``--json`` contract (more keys
+may be added, the listed ones never change meaning); :mod:`fleet.cli` prints it as JSON
 or renders it with rich.
+
+Two models judge the configured delays. ``ideal`` is the paper's continuous double
+integrator (14), exactly (:mod:`fleet.analysis.stability`); ``delays`` is the verdict
+the exit status follows: by default the loop as built (:mod:`fleet.analysis.asbuilt`:
+the sampled controller, the integrated velocity command, the wheels' lag, the
+estimator, the wait for each receiver's tick), or the ideal one with ``plant="ideal"``.
+The uniform-delay figures (``exact_tau_max`` and Lemma 2) are the ideal model's.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 from fleet.analysis.stability import (
     SCALE_CAP,
@@ -30,8 +37,47 @@ def finite_or_none(x: float | None) -> float | None:
     return float(x)
 
 
-def analyze(cfg: FleetConfig, topo: Topology | None = None) -> dict[str, Any]:
-    """The analysis report of DESIGN.md (``fleet analyze --json``)."""
+PlantModel = Literal["as_built", "ideal"]
+
+
+def plant_report(cfg: FleetConfig, model: PlantModel) -> dict[str, Any]:
+    """What the verdict assumed of the robots: the ``[plant]`` keys per robot."""
+    robots = {r.id: cfg.plant_of(r.id).model_dump() for r in cfg.robots}
+    return {"model": model, "rate_hz": cfg.fleet.rate_hz, "robots": robots}
+
+
+def _as_built_delays(cfg: FleetConfig, topo: Topology, ideal_margin: float) -> dict[str, Any]:
+    from fleet.analysis.asbuilt import asbuilt_verdict, plants_of
+
+    # The walk over the delay scale ends a quarter past the ideal model's margin: the
+    # loop as built only adds lag to it, and past the cap the margin is a lower bound.
+    cap = min(SCALE_CAP, 1.25 * ideal_margin + 0.5) if math.isfinite(ideal_margin) else 20.0
+    v = asbuilt_verdict(
+        topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
+        plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap,
+    )
+    return {
+        "model": "as_built",
+        "stable": v.stable,
+        "rightmost_real": v.rightmost_real,
+        "rightmost_imag": v.frequency,
+        "spectral_radius": v.radius,
+        "worst_zeta": v.zeta,
+        "worst_timing": v.timing,
+        "delay_scale_margin": v.delay_scale_margin,
+        "capped": v.capped,
+        "margin_zeta": v.margin_zeta,
+        "margin_frequency": v.margin_frequency,
+        "margin_timing": v.margin_timing,
+        "margin_spread": [v.margin_spread[0], finite_or_none(v.margin_spread[1])],
+        "timing_draws": v.draws,
+    }
+
+
+def analyze(
+    cfg: FleetConfig, topo: Topology | None = None, plant: PlantModel = "as_built"
+) -> dict[str, Any]:
+    """The analysis report of docs/reference.md (``fleet analyze --json``)."""
     topo = topo or Topology.from_config(cfg)
     k1, k2 = cfg.gains.k1, cfg.gains.k2
     z_lo, z_hi = cfg.fleet.noise_floor, cfg.fleet.noise_bound
@@ -60,6 +106,8 @@ def analyze(cfg: FleetConfig, topo: Topology | None = None) -> dict[str, Any]:
         "critical_eigenvalue": None,
         "paper_verdict": None,
         "delays": {"stable": None, "rightmost_real": None, "delay_scale_margin": None},
+        "ideal": {"stable": None, "rightmost_real": None, "delay_scale_margin": None},
+        "plant": plant_report(cfg, plant),
     }
     if not spanning:
         report["reason"] = (
@@ -91,7 +139,8 @@ def analyze(cfg: FleetConfig, topo: Topology | None = None) -> dict[str, Any]:
     )
     if topo.n >= 2:
         v = delay_verdict(topo, k1, k2, z_lo, z_hi, cfg.fleet.self_delay)
-        report["delays"] = {
+        report["ideal"] = {
+            "model": "ideal",
             "stable": v.stable,
             "rightmost_real": v.rightmost_real,
             "rightmost_imag": v.rightmost_imag,
@@ -103,8 +152,14 @@ def analyze(cfg: FleetConfig, topo: Topology | None = None) -> dict[str, Any]:
             "margin_frequency": v.margin_frequency,
         }
         report["paper_agrees"] = report["paper_verdict"] == v.stable
+        report["delays"] = (
+            _as_built_delays(cfg, topo, v.delay_scale_margin)
+            if plant == "as_built"
+            else report["ideal"]
+        )
     else:
-        report["delays"] = {"stable": True, "rightmost_real": None, "delay_scale_margin": None}
+        alone = {"stable": True, "rightmost_real": None, "delay_scale_margin": None}
+        report["delays"], report["ideal"] = alone, dict(alone)
     return report
 
 

@@ -131,6 +131,39 @@ def summarize(traj: Trajectories, offsets: FloatArray) -> FormationSummary:
     )
 
 
+@dataclass(frozen=True)
+class Settling:
+    """Whether the fleet's oscillation dies out, from the velocity disagreement
+    ``|v_i - mean v|`` (RMS over robots) in two windows at the end of a run."""
+
+    decays: bool
+    early_rms_mps: float
+    late_rms_mps: float
+    rate_per_s: float  # ln(late / early) / window: the envelope's growth rate
+
+
+SETTLED_MPS = 0.01  # below this the disagreement is the estimates' noise, not a mode
+DECAYING_PER_S = -0.005  # a slower fall is a limit cycle's wobble, not a decay
+
+
+def settling(traj: Trajectories, window_s: float) -> Settling:
+    """Judge the last ``2 window_s`` seconds of ``traj``: the oscillation decays when the
+    later window's RMS is under :data:`SETTLED_MPS` (only noise is left), or when it
+    falls from the earlier window's faster than :data:`DECAYING_PER_S`; one that keeps
+    its size, grows, or rides the speed limit does not."""
+    dev = traj.vel - traj.vel.mean(axis=1, keepdims=True)
+    spread = np.sqrt((dev**2).sum(axis=2).mean(axis=1))
+    t_end = float(traj.t[-1])
+    late = traj.t > t_end - window_s
+    early = (traj.t > t_end - 2 * window_s) & ~late
+    if not (late.any() and early.any()):
+        raise ValueError(f"the run is shorter than two windows of {window_s:g} s")
+    a1 = float(np.sqrt(np.mean(spread[early] ** 2)))
+    a2 = float(np.sqrt(np.mean(spread[late] ** 2)))
+    rate = math.log(max(a2, 1e-9) / max(a1, 1e-9)) / window_s
+    return Settling(a2 < SETTLED_MPS or rate < DECAYING_PER_S, a1, a2, rate)
+
+
 # -- the demo's --robots N fleet ------------------------------------------------------------
 
 ROOM = (4.0, 5.0)

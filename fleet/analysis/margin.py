@@ -38,5 +38,9 @@ def with_delays(cfg: FleetConfig, delays: Mapping[tuple[str, str], float]) -> Fl
 
 
 def analyze_measured(cfg: FleetConfig, delays: Mapping[tuple[str, str], float]) -> dict[str, Any]:
-    """The full ``fleet analyze`` report of ``cfg`` with the measured ``delays``."""
-    return analyze(with_delays(cfg, delays))
+    """The full ``fleet analyze`` report of ``cfg`` with the measured ``delays``.
+
+    On the ideal model still: what is measured (an age at use, a survey's one-way delay
+    plus a period) already holds the wait for the receiver's tick that the as-built model
+    adds itself, and each agent's arming check runs this every second."""
+    return analyze(with_delays(cfg, delays), plant="ideal")

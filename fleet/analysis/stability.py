@@ -34,6 +34,7 @@ What the paper gets right and wrong is in docs/paper-reproduction.md. In short:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from collections.abc import Callable
@@ -339,6 +340,12 @@ class CharSystem:
 @functools.cache
 def _blas() -> ThreadpoolController:
     return ThreadpoolController()
+
+
+def one_blas_thread() -> contextlib.AbstractContextManager[object]:
+    """BLAS on one thread: the nonsymmetric eigensolver gains little from two cores and
+    loses badly (3x measured, 7x under load) when the other core is busy."""
+    return _blas().limit(limits=1, user_api="blas")  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)

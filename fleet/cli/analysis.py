@@ -45,10 +45,20 @@ def _add_analyze(sub: Any) -> None:
         description="Stability analysis of a fleet.toml: Laplacian eigenvalues, Lemma 2 "
         "(paper and corrected), Theorem 1/2 as printed, the exact uniform-delay margin "
         "and the exact verdict for the configured per-link delays, worst case over "
-        "zeta in [noise_floor, noise_bound]. Exit 3 when the delays are not stable.",
+        "zeta in [noise_floor, noise_bound]: for the loop as built ([plant]: the sampled "
+        "controller, the velocity command, the wheels' lag, the estimator, the wait for "
+        "each tick; worst over tick phases), with the paper's continuous model beside it. "
+        "Exit 3 when the delays are not stable.",
     )
     add_config(an)
     an.add_argument("--self-delay", choices=["matched", "none"], help="override [fleet] self_delay")
+    an.add_argument(
+        "--plant",
+        choices=["as-built", "ideal"],
+        default="as-built",
+        help="the model the verdict and the exit status follow: the loop as built "
+        "(default) or the paper's continuous double integrator",
+    )
     an.add_argument(
         "--suggest", action="store_true", help="also search gains (k1, k2) with a larger margin"
     )
@@ -126,7 +136,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     # machinery is not worth importing for that.
     show = not args.json and err.is_terminal
     with err.status("analysing", spinner="dots") if show else nullcontext():
-        report = analyze(cfg)
+        report = analyze(cfg, plant="ideal" if args.plant == "ideal" else "as_built")
     suggestion = None
     if args.suggest and report["spanning_tree"]:
         from fleet.analysis.gain_design import suggest_gains

@@ -15,6 +15,8 @@ A ``fleet.toml`` has one required part, the robots, and optional sections::
                             acl, operators, routers (fleet.security.acl, docs/security.md)
     [safety]                the agent's limits, geofence and stop conditions
     [survey]                how fleet ping measures the links
+    [plant]                 the robot as built, for the verdict: actuator lag and dead
+                            time, the estimator; a robot's ``plant = {...}`` overrides it
 
 A section left out takes its defaults, so a file with only ``[[robots]]`` and
 ``[[links]]`` is complete. ``docs/reference.md`` ("fleet.toml") lists every key with
@@ -61,6 +63,8 @@ __all__ = [
     "FleetSection",
     "Gains",
     "Link",
+    "PlantOverride",
+    "PlantSection",
     "Robot",
     "SafetySection",
     "Security",
@@ -192,6 +196,40 @@ class Gains(BaseModel):
     k2: Positive = 1.4
 
 
+class PlantSection(BaseModel):
+    """``[plant]``: the loop between the law's ``u`` and the robot's motion, as the
+    as-built verdict models it (:mod:`fleet.analysis.loop_model`).
+
+    The controller runs at ``[fleet] rate_hz`` and integrates ``u`` into a velocity
+    command (limited by ``[safety] max_speed`` and ``max_accel``), held until the next
+    tick. The wheels follow it after ``dead_time_s`` with a first-order lag of
+    ``actuator_tau_s`` (the emulator's motor: 0.05 s, no dead time; ``fleet identify``
+    measures a real board's). ``estimator``: ``"kalman"`` models the agent's filter
+    exactly from its gains and its measurements' rates (the encoder velocity every tick,
+    a UWB fix every ``uwb_period_s``, taken as the nearest whole number of control
+    periods: the fixes' gain is small, so their exact phase hardly matters); ``"exact"``
+    assumes the robot knows its true position and velocity (an external motion capture).
+    """
+
+    model_config = _MODEL_CONFIG
+
+    actuator_tau_s: Annotated[Number, Field(ge=0, le=2.0)] = 0.05
+    dead_time_s: Annotated[Number, Field(ge=0, le=1.0)] = 0.0
+    estimator: Literal["kalman", "exact"] = "kalman"
+    uwb_period_s: Annotated[Number, Field(gt=0, le=10.0)] = 0.1
+
+
+class PlantOverride(BaseModel):
+    """A robot's ``plant = {...}``: the ``[plant]`` keys it sets differently."""
+
+    model_config = _MODEL_CONFIG
+
+    actuator_tau_s: Annotated[Number, Field(ge=0, le=2.0)] | None = None
+    dead_time_s: Annotated[Number, Field(ge=0, le=1.0)] | None = None
+    estimator: Literal["kalman", "exact"] | None = None
+    uwb_period_s: Annotated[Number, Field(gt=0, le=10.0)] | None = None
+
+
 class Robot(BaseModel):
     """One ``[[robots]]`` table."""
 
@@ -203,6 +241,7 @@ class Robot(BaseModel):
     start_vel: Vec2 = (0.0, 0.0)
     motor: str = SIM_DEVICE
     uwb: str = SIM_DEVICE
+    plant: PlantOverride | None = None
 
     @field_validator("id")
     @classmethod
@@ -541,6 +580,7 @@ class FleetConfig(BaseModel):
     zenoh: ZenohSection = Field(default_factory=ZenohSection)
     safety: SafetySection = Field(default_factory=SafetySection)
     survey: SurveySection = Field(default_factory=SurveySection)
+    plant: PlantSection = Field(default_factory=PlantSection)
 
     @field_validator("robots")
     @classmethod
@@ -607,6 +647,14 @@ class FleetConfig(BaseModel):
                 "fence_margin",
             )
         return self
+
+    def plant_of(self, robot_id: str) -> PlantSection:
+        """Robot ``robot_id``'s plant: ``[plant]`` with the robot's own ``plant`` keys."""
+        robot = next(r for r in self.robots if r.id == robot_id)
+        if robot.plant is None:
+            return self.plant
+        own = robot.plant.model_dump(exclude_none=True)
+        return self.plant.model_copy(update=own)
 
     @property
     def room(self) -> tuple[tuple[float, float], tuple[float, float]]:

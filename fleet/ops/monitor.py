@@ -179,7 +179,7 @@ class FleetMonitor:
         self._in = {i: {j for j, t in self.links if t == i} for i in self.ids}
         self.offsets = np.array([r.offset for r in cfg.robots], dtype=float)
         # the uniform-delay margin depends on the graph and gains only, not the delays
-        base = analyze(cfg)
+        base = analyze(cfg, plant="ideal")
         self.spanning_tree = bool(base["spanning_tree"])
         self.exact_tau_max: float | None = base["exact_tau_max"]
         self._lock = threading.Lock()

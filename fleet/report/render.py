@@ -69,33 +69,68 @@ def render_analysis(r: dict[str, Any], out: Console, source: str) -> None:
         _num(r["paper_tau_max"], ".4f", " s"),
         f"exact, worst at ζ = {r['exact_tau_max_zeta']:g} (paper: ζ = noise_bound)",
     )
-    d = r["delays"]
     t.add_row("largest link delay", _num(r["max_delay"], ".4f", " s"), "", "")
-    if d.get("rightmost_real") is not None:
+    for primary, d in _verdicts(r):
+        if d.get("rightmost_real") is None:
+            continue
+        model = "as built" if d.get("model") == "as_built" else "continuous model"
         t.add_row(
-            "rightmost root (worst ζ)",
+            "rightmost root (worst ζ)" if primary else "  continuous model",
             _num(d["rightmost_real"], ".4g", " 1/s"),
             "",
-            f"ζ = {d['worst_zeta']:.3g}; < 0 means the disagreement decays",
+            f"{model}, ζ = {d['worst_zeta']:.3g}; < 0 means the disagreement decays",
         )
-        margin = (
-            "unbounded (≥ 1000)" if d.get("unbounded") else _num(d["delay_scale_margin"], ".4f")
-        )
+        bound = "≥ " if d.get("capped") else ""
         t.add_row(
-            "delay scale margin",
-            margin,
+            "delay scale margin" if primary else "  continuous model",
+            bound + _num(d["delay_scale_margin"], ".4f"),
             "",
-            "all delays may grow by this factor"
-            if d["stable"]
-            else "delays must shrink by this factor",
+            f"{model}: "
+            + ("all delays may grow by this factor" if d["stable"]
+               else "delays must shrink by this factor") + _spread(d),
         )
     out.print(t)
+    d = r["delays"]
     verdict = "[bold green]STABLE[/]" if d["stable"] else "[bold red]UNSTABLE[/]"
     paper = "stable" if r["paper_verdict"] else "unstable"
     agree = (
         "" if r.get("paper_agrees", True) else "  [yellow](the paper's theorem says otherwise)[/]"
     )
-    out.print(f"Configured delays: {verdict}; the paper's bound would say {paper}.{agree}")
+    model = "the loop as built" if d.get("model") == "as_built" else "the continuous model"
+    out.print(f"Configured delays ({model}): {verdict}; the paper's bound would say "
+              f"{paper}.{agree}")
+    ideal = r.get("ideal", {})
+    if d.get("model") == "as_built" and ideal.get("stable") and not d["stable"]:
+        out.print("[yellow]The paper's continuous model calls these delays stable; the "
+                  "sampled loop with its lags does not.[/]")
+    plant = r.get("plant", {})
+    if plant.get("model") == "as_built":
+        kinds = {tuple(sorted(p.items())) for p in plant["robots"].values()}
+        desc = "; ".join(_plant_text(dict(k)) for k in sorted(kinds))
+        out.print(f"Plant (\\[plant]): {plant['rate_hz']:g} Hz ticks, {desc}; tick phases: "
+                  f"worst of {d.get('timing_draws', 0)} draws.")
+
+
+def _verdicts(r: dict[str, Any]) -> list[tuple[bool, dict[str, Any]]]:
+    """(is the verdict, the model's map): the as-built one first, the continuous beside."""
+    d, ideal = r["delays"], r.get("ideal", {})
+    if d.get("model") == "as_built":
+        return [(True, d), (False, ideal)]
+    return [(True, d)]
+
+
+def _spread(d: dict[str, Any]) -> str:
+    spread = d.get("margin_spread")
+    if not spread or spread[1] is None or spread[1] - spread[0] < 5e-4:
+        return ""
+    return f"; over tick phases ×{spread[0]:.3f}..×{spread[1]:.3f}"
+
+
+def _plant_text(p: dict[str, Any]) -> str:
+    est = "the agent's Kalman filter" if p["estimator"] == "kalman" else "exact state"
+    dead = f" + {p['dead_time_s'] * 1e3:g} ms dead time" if p["dead_time_s"] else ""
+    return (f"wheels lag {p['actuator_tau_s'] * 1e3:g} ms{dead}, {est}, UWB every "
+            f"{p['uwb_period_s']:g} s")
 
 
 def render_suggestion(s: Suggestion, out: Console) -> None:

@@ -103,7 +103,9 @@ def test_no_command_is_usage_error() -> None:
 
 
 def test_analyze_json_stable_ring(tmp_path: Path) -> None:
-    r = fleet("analyze", "--config", str(write(tmp_path, RING4.format(d=0.1))), "--json")
+    # 0.05 s: the loop as built (50 Hz, the wheels' lag, the filter) has margin x2 there;
+    # at 0.1 s it is at its edge for zeta = 2 (the continuous model alone says x1.8)
+    r = fleet("analyze", "--config", str(write(tmp_path, RING4.format(d=0.05))), "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out.keys() >= ANALYZE_KEYS
@@ -123,7 +125,7 @@ def test_analyze_exit_3_when_delays_too_long(tmp_path: Path) -> None:
 
 
 def test_analyze_table_output(tmp_path: Path) -> None:
-    r = fleet("analyze", "--config", str(write(tmp_path, RING4.format(d=0.1))))
+    r = fleet("analyze", "--config", str(write(tmp_path, RING4.format(d=0.05))))
     assert r.returncode == 0, r.stderr
     assert "STABLE" in r.stdout and "delay scale margin" in r.stdout
 

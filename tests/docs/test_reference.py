@@ -203,6 +203,8 @@ def _doc_type(annotation: Any) -> Callable[[str], bool]:
         return lambda cell: cell == scalar[inner]
     if typing.get_origin(inner) is Literal:
         return lambda cell: cell == "string"
+    if isinstance(inner, type) and issubclass(inner, BaseModel):
+        return lambda cell: cell == "table"
     if typing.get_origin(inner) is tuple:
         args = typing.get_args(inner)
         if len(args) == 2 and args[1] is Ellipsis:
@@ -350,9 +352,11 @@ def analyze_outputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[
     _, suggested = run("analyze", "-C", str(PAPER), "--json", "--suggest")
     status, no_tree = run("analyze", "-C", str(split), "--json")
     assert status == 3 and no_tree["spanning_tree"] is False
+    _, ideal = run("analyze", "-C", str(PAPER), "--json", "--plant", "ideal")
     return {
-        "always": [plain, suggested, no_tree],
-        "with a spanning tree and ≥ 2 robots": [plain, suggested],
+        "always": [plain, suggested, no_tree, ideal],
+        "with a spanning tree and ≥ 2 robots": [plain, suggested, ideal],
+        "as built": [plain, suggested],
         "without a spanning tree": [no_tree],
         "with --suggest": [suggested],
     }

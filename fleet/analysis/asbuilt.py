@@ -1,0 +1,359 @@
+"""The stability verdict for the loop as built (:mod:`fleet.analysis.loop_model`).
+
+The loop is stable when the monodromy ``Phi`` of one hyperperiod (``P`` ticks of
+``T``) has every eigenvalue inside the unit circle, once the consensus subspace is set
+aside: a common translation is a fixed point of ``Phi`` (the formation's place is not
+fixed by consensus), and with ``matched`` own states a common constant velocity is one
+too, up to the translation it accumulates (a Jordan block at 1). The translation is
+quotiented out exactly (``Phi`` maps it to itself); the velocity mode is then the one
+eigenvalue at 1 left, and is dropped. ``spectral_radius`` is the largest modulus of the
+rest; the equivalent continuous rightmost root is ``ln(radius) / (P T)``.
+
+Delay-scale margin. A link's delay ``d`` enters only through which State the receiver
+finds at its tick (``m = floor((s d + phi_j - phi_i) / T) + 1``), so the spectrum is constant
+between the scales where some ``m`` steps, and changes only there. The margin is found
+by walking those scales upward and evaluating each piece until the first unstable one:
+no monotonicity is assumed (a fleet may be unstable at one scale and stable at a larger
+one; the margin is the first loss of stability).
+
+Tick phases. The agents' tick phases (and the boards' encoder-report phases) are set by
+when each process started, so unless they are given the verdict is the worst over a
+fixed set of phase draws (synchronous, evenly staggered, and seeded random draws); the
+spread over the draws is reported beside it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from fleet.analysis.loop_model import (
+    EstimatorModel,
+    LoopModel,
+    LoopPlant,
+    LoopTiming,
+    monodromy,
+    structural_vectors,
+)
+from fleet.analysis.stability import one_blas_thread
+from fleet.analysis.topology import Topology
+from fleet.config import FleetConfig
+
+__all__ = [
+    "LoopRadius",
+    "MarginResult",
+    "TimingDraw",
+    "asbuilt_verdict",
+    "delay_scale_margin",
+    "plants_of",
+    "spectral_radius",
+    "timing_draws",
+    "with_timing",
+]
+
+FloatArray = NDArray[np.float64]
+
+# Above this many states the spectrum is taken with ARPACK instead of a dense eig.
+DENSE_LIMIT = 2500
+# The velocity mode's eigenvalue at 1 is dropped when it is this close to 1.
+UNIT_TOL = 1e-7
+
+
+@dataclass(frozen=True)
+class LoopRadius:
+    """The spectrum's verdict for one model: radius, its eigenvalue, the continuous
+    equivalent ``ln(radius) / (P T)`` and its frequency."""
+
+    radius: float
+    eigenvalue: complex
+    rightmost_real: float
+    frequency: float
+    states: int
+
+    @property
+    def stable(self) -> bool:
+        return self.radius < 1.0
+
+
+def _quotient_eigs(phi: FloatArray, e: FloatArray) -> NDArray[np.complex128]:
+    """Eigenvalues of ``phi`` on the quotient by its fixed vector ``e``: in coordinates
+    where ``e`` is the k-th axis (``e_k = 1``), ``phi`` is block triangular and the
+    quotient map is ``phi`` without row and column k, less ``e`` times row k."""
+    k = int(np.argmax(np.abs(e)))
+    keep = np.arange(len(e)) != k
+    ek = e / e[k]
+    C = phi[np.ix_(keep, keep)] - np.outer(ek[keep], phi[k, keep])
+    return np.linalg.eigvals(C)
+
+
+def _sparse_eigs(phi: sp.csr_matrix, e: FloatArray, count: int) -> NDArray[np.complex128]:
+    """The largest-modulus eigenvalues of ``phi`` with the fixed vector ``e`` deflated
+    (Wielandt: ``phi - e g^T`` with ``g^T e = 1`` sends e's eigenvalue 1 to 0)."""
+    g = e / float(e @ e)
+    op = spla.LinearOperator(
+        phi.shape, matvec=lambda x: phi @ x - e * float(g @ (phi @ x)), dtype=np.float64
+    )
+    vals: NDArray[np.complex128] = spla.eigs(op, k=count, which="LM", return_eigenvectors=False,
+                                             tol=1e-10, maxiter=5000)
+    return vals
+
+
+def spectral_radius(model: LoopModel) -> LoopRadius:
+    """The loop's spectral radius off the consensus subspace (module doc)."""
+    phi, lay = monodromy(model)
+    n = model.topology.n
+    e = structural_vectors(lay, n)
+    if phi.shape[0] <= DENSE_LIMIT:
+        eigs = _quotient_eigs(phi.toarray(), e)
+    else:
+        eigs = _sparse_eigs(phi, e, count=min(12, phi.shape[0] - 2))
+    if model.self_delay == "matched" and eigs.size:
+        k = int(np.argmin(np.abs(eigs - 1.0)))
+        if abs(eigs[k] - 1.0) < UNIT_TOL:
+            eigs = np.delete(eigs, k)
+    if not eigs.size:
+        return LoopRadius(0.0, 0j, -math.inf, 0.0, phi.shape[0])
+    k = int(np.argmax(np.abs(eigs)))
+    lam = complex(eigs[k])
+    span = model.hyperperiod * model.period_s
+    radius = abs(lam)
+    real = math.log(radius) / span if radius > 0 else -math.inf
+    return LoopRadius(radius, lam, real, abs(math.atan2(lam.imag, lam.real)) / span,
+                      phi.shape[0])
+
+
+# --------------------------------------------------------------------------- timings
+
+
+@dataclass(frozen=True)
+class TimingDraw:
+    """One draw of the phases the runtime does not fix: every robot's tick phase and
+    its board's encoder-report lead, in seconds."""
+
+    name: str
+    phases: tuple[float, ...]
+    encoder_leads: tuple[float, ...]
+
+
+def timing_draws(n: int, period_s: float, count: int, seed: int = 0) -> list[TimingDraw]:
+    """Synchronous ticks, evenly staggered ticks, then ``count - 2`` seeded random draws
+    (phases and encoder leads uniform over a period)."""
+    T = period_s
+    draws = [TimingDraw("synchronous", (0.0,) * n, (0.5 * T,) * n)]
+    if count >= 2:
+        draws.append(TimingDraw("staggered", tuple(i * T / n for i in range(n)),
+                                (0.5 * T,) * n))
+    rng = np.random.default_rng(seed)
+    for k in range(max(0, count - 2)):
+        ph = rng.uniform(0.0, T, n)
+        lead = rng.uniform(0.0, 0.95 * T, n)
+        draws.append(TimingDraw(f"random {k + 1}", tuple(float(x) for x in ph),
+                                tuple(float(x) for x in lead)))
+    return draws
+
+
+def with_timing(plants: Sequence[LoopPlant], draw: TimingDraw) -> tuple[LoopPlant, ...]:
+    """The plants with this draw's encoder leads (plants without an estimator as they are)."""
+    out = []
+    for plant, lead in zip(plants, draw.encoder_leads, strict=True):
+        est = plant.estimator
+        if est is not None:
+            latency = est.encoder_latency_s
+            lead = min(lead, plant.period_s - latency - 1e-9)
+            est = replace(est, encoder_lead_s=lead)
+            plant = replace(plant, estimator=est)
+        out.append(plant)
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- margin
+
+
+@dataclass(frozen=True)
+class MarginResult:
+    """The first delay scale at which the loop is not stable (inf: none up to the
+    search's end), and the radius just below it and at it."""
+
+    scale: float
+    below: LoopRadius | None
+    at: LoopRadius | None
+    pieces: int
+
+
+def _breakpoints(topo: Topology, phases: Sequence[float], T: float, s_max: float) -> list[float]:
+    """The scales in (0, s_max] where some link's State index steps."""
+    points: set[float] = set()
+    for i in range(topo.n):
+        for j in range(topo.n):
+            d = topo.delays[i, j]
+            if topo.adjacency[i, j] == 0.0 or d <= 0.0:
+                continue
+            # s d + phi_j - phi_i = n T  ->  s = (n T + phi_i - phi_j) / d
+            off = phases[i] - phases[j]
+            m_lo = math.ceil(-off / T - 1e-12)
+            m_hi = math.floor((s_max * d - off) / T + 1e-12) + 1
+            for m in range(m_lo, m_hi + 1):
+                s = (m * T + off) / d
+                if 0.0 < s <= s_max:
+                    points.add(s)
+    return sorted(points)
+
+
+def delay_scale_margin(
+    build: Callable[[float], LoopModel],
+    topo: Topology,
+    phases: Sequence[float],
+    period_s: float,
+    s_max: float = 20.0,
+) -> MarginResult:
+    """Walk the pieces of constant spectrum upward from scale 0 (module doc).
+
+    ``build(scale)`` makes the model with every transport delay times ``scale``. At a
+    breakpoint the State index has already stepped (a State due exactly at the tick is
+    not used), so a piece starts at its breakpoint, and is evaluated a hair inside."""
+    points = _breakpoints(topo, phases, period_s, s_max)
+    starts = [0.0, *points]
+    below: LoopRadius | None = None
+    for k, s0 in enumerate(starts):
+        s_end = starts[k + 1] if k + 1 < len(starts) else s_max
+        probe = s0 + 1e-9 * max(1.0, s_end - s0) if k else min(1e-6, 0.5 * s_end)
+        r = spectral_radius(build(probe))
+        if not r.stable:
+            return MarginResult(s0, below, r, k + 1)
+        below = r
+    return MarginResult(math.inf, below, None, len(starts))
+
+
+# --------------------------------------------------------------------------- the verdict
+
+
+@dataclass(frozen=True)
+class AsBuiltVerdict:
+    """The as-built loop at the configured delays and its delay-scale margin, each the
+    worst over the zeta samples and the timing draws (or the given timing)."""
+
+    stable: bool
+    radius: float
+    rightmost_real: float
+    frequency: float
+    zeta: float
+    timing: str
+    delay_scale_margin: float  # math.inf: still stable at ``scale_cap``
+    margin_zeta: float
+    margin_timing: str
+    margin_spread: tuple[float, float]  # the least and largest margin over the draws
+    margin_frequency: float  # rad/s of the mode that goes unstable at the margin
+    capped: bool  # no instability up to the walk's end: the margin is a lower bound
+    draws: int
+    states: int
+
+
+def _zetas(lo: float, hi: float) -> list[float]:
+    return [lo] if hi - lo <= 1e-12 * max(1.0, hi) else [lo, 0.5 * (lo + hi), hi]
+
+
+def asbuilt_verdict(
+    topo: Topology,
+    k1: float,
+    k2: float,
+    zeta_range: tuple[float, float],
+    plants: Sequence[LoopPlant],
+    self_delay: str = "matched",
+    *,
+    timing: TimingDraw | None = None,
+    draws: int = 4,
+    scale_cap: float = 20.0,
+) -> AsBuiltVerdict:
+    """Worst over zeta in ``zeta_range`` and over the timing draws (``timing`` given:
+    that one alone) of the spectral radius at the configured delays and of the margin.
+
+    The margin walk of each draw stops at the least margin found so far: pieces past it
+    cannot lower the worst case. It ends at ``scale_cap``: stable up to there, the margin
+    is reported as ``scale_cap`` with ``capped`` (a lower bound)."""
+    with one_blas_thread():
+        return _asbuilt_verdict(topo, k1, k2, zeta_range, plants, self_delay, timing,
+                                draws, scale_cap)
+
+
+def _asbuilt_verdict(
+    topo: Topology,
+    k1: float,
+    k2: float,
+    zeta_range: tuple[float, float],
+    plants: Sequence[LoopPlant],
+    self_delay: str,
+    timing: TimingDraw | None,
+    draws: int,
+    scale_cap: float,
+) -> AsBuiltVerdict:
+    T = plants[0].period_s
+    candidates = [timing] if timing is not None else timing_draws(topo.n, T, draws)
+    worst_now: tuple[LoopRadius, float, str] | None = None
+    margin_best: tuple[float, float, str] = (math.inf, zeta_range[0], candidates[0].name)
+    frequency = 0.0
+    per_draw: list[float] = []
+    for draw in candidates:
+        pl = with_timing(plants, draw)
+        draw_margin = math.inf
+        for zeta in _zetas(*zeta_range):
+            def build(s: float, pl: tuple[LoopPlant, ...] = pl, zeta: float = zeta,
+                      draw: TimingDraw = draw) -> LoopModel:
+                return LoopModel(_scaled(topo, s), k1, k2, zeta, pl,
+                                 LoopTiming(draw.phases), self_delay)  # type: ignore[arg-type]
+            now = spectral_radius(build(1.0))
+            if worst_now is None or now.radius > worst_now[0].radius:
+                worst_now = (now, zeta, draw.name)
+            cap = min(scale_cap, margin_best[0]) if timing is None else scale_cap
+            res = delay_scale_margin(build, topo, draw.phases, T, s_max=cap)
+            draw_margin = min(draw_margin, res.scale)
+            if res.scale < margin_best[0]:
+                margin_best = (res.scale, zeta, draw.name)
+                frequency = res.at.frequency if res.at is not None else 0.0
+        per_draw.append(draw_margin)
+    assert worst_now is not None
+    r, zeta_w, name_w = worst_now
+    finite = [m for m in per_draw if math.isfinite(m)]
+    capped = not math.isfinite(margin_best[0])
+    return AsBuiltVerdict(
+        stable=r.stable,
+        radius=r.radius,
+        rightmost_real=r.rightmost_real,
+        frequency=r.frequency,
+        zeta=zeta_w,
+        timing=name_w,
+        delay_scale_margin=scale_cap if capped else margin_best[0],
+        margin_zeta=margin_best[1],
+        margin_timing=margin_best[2],
+        # a draw's walk stops at the least margin so far, so its own margin is only
+        # known to lie above that: the spread's top is a lower bound of the best draw
+        margin_spread=(min(per_draw), max(finite) if finite else math.inf),
+        margin_frequency=frequency,
+        capped=capped,
+        draws=len(candidates),
+        states=r.states,
+    )
+
+
+def _scaled(topo: Topology, s: float) -> Topology:
+    return Topology(topo.ids, topo.adjacency, topo.delays * s)
+
+
+def plants_of(cfg: FleetConfig) -> tuple[LoopPlant, ...]:
+    """Every robot's loop from ``[fleet] rate_hz`` and its ``[plant]`` (module doc of
+    :mod:`fleet.analysis.loop_model`), in config order."""
+    rate = cfg.fleet.rate_hz
+    out = []
+    for robot in cfg.robots:
+        pl = cfg.plant_of(robot.id)
+        # the fixes arrive on the tag's own clock; the model takes them every whole
+        # number of ticks, the nearest to the tag's period (their gain is small)
+        uwb_ticks = max(1, round(pl.uwb_period_s * rate))
+        est = None if pl.estimator == "exact" else EstimatorModel(uwb_period_s=uwb_ticks / rate)
+        out.append(LoopPlant(rate, pl.actuator_tau_s, pl.dead_time_s, est))
+    return tuple(out)

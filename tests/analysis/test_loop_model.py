@@ -1,0 +1,277 @@
+"""fleet.analysis.loop_model and fleet.analysis.asbuilt: the loop as built, checked two ways.
+
+1. Against the continuous analysis: as the rate grows and the lag and the estimator go,
+   the as-built margin tends to the exact margin of the paper's system (14).
+2. Against the production code run in time: the fleet's own ConsensusController and
+   PlanarEstimator, fed event by event on the same tick grid (encoder reports, UWB fixes,
+   States arriving after their delays, wheels with the first-order lag integrated
+   exactly), grow or decay at the rate the monodromy's spectral radius predicts. This
+   checks the model's bookkeeping (which State is used, the own-state interpolation, the
+   filter's order of updates, the command's integration) against what the agent runs.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleet.analysis.asbuilt import (
+    delay_scale_margin,
+    spectral_radius,
+    timing_draws,
+    with_timing,
+)
+from fleet.analysis.loop_model import (
+    EstimatorModel,
+    LoopModel,
+    LoopPlant,
+    LoopTiming,
+    ages_at_use,
+    monodromy,
+    structural_vectors,
+)
+from fleet.analysis.stability import char_system
+from fleet.analysis.stability import delay_scale_margin as continuous_margin
+from fleet.analysis.topology import Topology
+from fleet.config import load_config
+from fleet.control.controller import ConsensusController, ControllerParams, Link, TimedState
+from fleet.control.estimator import PlanarEstimator
+
+PHYSICAL = Path(__file__).resolve().parents[2] / "examples" / "paper_physical.toml"
+K1, K2 = 1.0, 1.4
+
+
+def _physical() -> Topology:
+    return Topology.from_config(load_config(PHYSICAL))
+
+
+def _scaled(topo: Topology, s: float) -> Topology:
+    return Topology(topo.ids, topo.adjacency, topo.delays * s)
+
+
+def _model(topo: Topology, zeta: float, plant: LoopPlant, phases: tuple[float, ...],
+           self_delay: str = "matched") -> LoopModel:
+    return LoopModel(topo, K1, K2, zeta, (plant,) * topo.n, LoopTiming(phases),
+                     self_delay)  # type: ignore[arg-type]
+
+
+def test_the_common_translation_is_a_fixed_point() -> None:
+    topo = _physical()
+    plant = LoopPlant(50.0, 0.05, 0.003, EstimatorModel(encoder_lead_s=0.007, uwb_lead_s=0.002))
+    phi, lay = monodromy(_model(topo, 1.0, plant, (0.0, 0.004, 0.011, 0.017)))
+    e = structural_vectors(lay, topo.n)
+    assert np.abs(phi @ e - e).max() < 1e-12
+
+
+def test_the_age_at_use_is_the_delay_plus_the_wait_for_the_receivers_tick() -> None:
+    topo = _physical()
+    phases = (0.0, 0.004, 0.011, 0.017)
+    ages, _ = ages_at_use(_model(topo, 1.0, LoopPlant(50.0), phases))
+    T = 0.02
+    for i in range(4):
+        for j in range(4):
+            if topo.adjacency[i, j]:
+                d = topo.delays[i, j]
+                assert d < ages[i, j] <= d + T + 1e-12
+                # the State used was stamped at the sender's tick k - m
+                assert math.isclose((phases[i] - ages[i, j] - phases[j]) / T % 1.0, 0.0,
+                                    abs_tol=1e-9) or math.isclose(
+                    (phases[i] - ages[i, j] - phases[j]) / T % 1.0, 1.0, abs_tol=1e-9)
+
+
+@pytest.mark.parametrize("zeta", [1.0, 2.0])
+def test_fast_sampling_without_lag_tends_to_the_continuous_system(zeta: float) -> None:
+    topo = _physical()
+    exact = continuous_margin(topo, K1, K2, zeta, zeta, "matched")[0]
+    # the rightmost root at half the margin, as the rate grows
+    half = _scaled(topo, 0.5 * exact)
+    continuous = char_system(half, K1, K2, zeta, "matched").rightmost().real
+    gaps = []
+    for rate in (50.0, 200.0):
+        plant = LoopPlant(rate)
+        r = spectral_radius(_model(half, zeta, plant, (0.0,) * topo.n))
+        gaps.append(abs(r.rightmost_real - continuous))
+    # the waits for a tick and the hold are delays of about a period: the gap shrinks
+    # about as fast as the period
+    assert gaps[1] < 0.4 * gaps[0]
+    assert gaps[1] < 0.05 * abs(continuous)
+    # and the margin itself: stable just below the continuous one, unstable just above
+    fast = LoopPlant(200.0)
+    assert spectral_radius(_model(_scaled(topo, 0.95 * exact), zeta, fast, (0.0,) * 4)).stable
+    assert not spectral_radius(_model(_scaled(topo, 1.02 * exact), zeta, fast, (0.0,) * 4)).stable
+
+
+# --------------------------------------------------------------------------- in time
+
+
+def _run_production_loop(topo: Topology, zeta: float, plant: LoopPlant,
+                         phases: tuple[float, ...], duration: float,
+                         seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The fleet's own controller and estimator on one axis, event by event.
+
+    Returns the times of robot 0's ticks and the disagreement norm there (the spread of
+    the true positions and velocities about their means)."""
+    n = topo.n
+    T = plant.period_s
+    est_model = plant.estimator
+    assert est_model is not None and plant.dead_time_s == 0.0
+    tau = plant.actuator_tau_s
+    uwb_every = round(est_model.uwb_period_s / T)
+    rng = np.random.default_rng(seed)
+    p = rng.normal(0.0, 0.05, n)
+    w = np.zeros(n)
+    cmd = np.zeros(n)
+    t_now = 0.0
+    controllers = []
+    estimators = []
+    for i in range(n):
+        links = {topo.ids[j]: Link(topo.adjacency[i, j], (0.0, 0.0))
+                 for j in range(n) if topo.adjacency[i, j]}
+        controllers.append(ConsensusController(
+            ControllerParams(K1, K2, (0.0, 0.0), T, zeta=zeta, history_s=3.0), links))
+        e = PlanarEstimator(est_model.params)
+        estimators.append(e)
+    latest: list[dict[str, TimedState]] = [{} for _ in range(n)]
+    last_enc_pos = [None] * n
+    pending_enc: list[tuple[float, float] | None] = [None] * n
+    pending_fix: list[tuple[float, float] | None] = [None] * n
+    events: list[tuple[float, int, int, int, tuple[float, ...]]] = []
+    seq = 0
+
+    def push(t: float, kind: int, i: int, payload: tuple[float, ...]) -> None:
+        nonlocal seq
+        seq += 1
+        heapq.heappush(events, (t, kind, seq, i, payload))
+
+    # kinds, in the order of equal times: 0 sample, 1 arrival, 2 tick
+    for i in range(n):
+        push(phases[i], 2, i, (0.0, 0.0, 0.0))
+        push(phases[i] - est_model.encoder_lead_s + T, 0, i, (0.0, 0.0, 0.0))
+    times, spread = [], []
+    tick_count = [0] * n
+
+    def advance(t: float) -> None:
+        nonlocal t_now, p, w
+        s = t - t_now
+        if s <= 0:
+            return
+        if tau > 0:
+            e = math.exp(-s / tau)
+            a = tau * (1 - e)
+            p = p + a * w + (s - a) * cmd
+            w = e * w + (1 - e) * cmd
+        else:
+            p = p + s * cmd
+            w = cmd.copy()
+        t_now = t
+
+    while events:
+        t, kind, _, i, payload = heapq.heappop(events)
+        if t > duration:
+            break
+        advance(t)
+        if kind == 0:  # an encoder report of robot i stamped now; maybe a fix too
+            if last_enc_pos[i] is not None:
+                pending_enc[i] = (t, (p[i] - last_enc_pos[i]) / T)
+            last_enc_pos[i] = p[i]
+            push(t + T, 0, i, (0.0, 0.0, 0.0))
+        elif kind == 1:  # a State of robot j arriving at robot i: the newest one wins
+            j = int(payload[0])
+            latest[i][topo.ids[j]] = TimedState.of_floats(payload[1], payload[2], 0.0,
+                                                          payload[3], 0.0)
+        else:  # robot i's tick
+            k = tick_count[i]
+            tick_count[i] += 1
+            est = estimators[i]
+            if not est.initialized:
+                est.initialize(t, (p[i], 0.0), (w[i], 0.0))
+            if pending_enc[i] is not None:
+                ts, z = pending_enc[i]
+                est.update_velocity(ts, (z, 0.0))
+                pending_enc[i] = None
+            if k % uwb_every == est_model.uwb_tick % uwb_every:
+                # the fix was measured uwb_lead_s before this tick: its position then
+                t_fix = t - est_model.uwb_lead_s
+                pending_fix[i] = (t_fix, float(_position_at(p[i], w[i], cmd[i], tau,
+                                                            t_fix - t)))
+            if pending_fix[i] is not None:
+                tf, zf = pending_fix[i]
+                est.update_uwb(tf, (zf, 0.0))
+                pending_fix[i] = None
+            x0, _, v0, _ = est.estimate_xy(t)
+            out = controllers[i].step(t, (x0, 0.0), (v0, 0.0), latest[i])
+            cmd[i] = float(out.v_cmd[0])
+            for r in range(n):
+                if topo.adjacency[r, i]:
+                    push(t + topo.delays[r, i], 1, r, (float(i), t, x0, v0))
+            push(t + T, 2, i, (0.0, 0.0, 0.0))
+            if i == 0:
+                times.append(t)
+                dp, dw = p - p.mean(), w - w.mean()
+                spread.append(math.sqrt(float(dp @ dp + dw @ dw)))
+    return np.array(times), np.array(spread)
+
+
+def _position_at(p: float, w: float, c: float, tau: float, dt: float) -> float:
+    """The true position dt (< 0: back) from now, the command c held over that span."""
+    if tau > 0:
+        e = math.exp(-dt / tau)
+        a = tau * (1 - e)
+        return p + a * w + (dt - a) * c
+    return p + dt * c
+
+
+def _growth(times: np.ndarray, spread: np.ndarray, t0: float) -> float:
+    """The disagreement's exponential rate (1/s) after t0, from the envelope's peaks."""
+    keep = times >= t0
+    t, y = times[keep], np.log(spread[keep])
+    # the upper envelope over windows of 1 s removes the oscillation
+    edges = np.arange(t[0], t[-1], 1.0)
+    peak_t, peak_y = [], []
+    for a in edges:
+        m = (t >= a) & (t < a + 1.0)
+        if m.any():
+            k = int(np.argmax(np.where(m, y, -np.inf)))
+            peak_t.append(t[k])
+            peak_y.append(y[k])
+    slope, _ = np.polyfit(peak_t, peak_y, 1)
+    return float(slope)
+
+
+# at these scales the dominant mode is the oscillating disagreement; further below it
+# is the estimate's slow offset, which UWB corrects (0.015 of it a fix, about -0.15/s)
+# and which a run started from exact estimates does not excite
+@pytest.mark.parametrize("scale", [2.7, 3.2])
+def test_the_production_loop_grows_or_decays_as_the_spectrum_predicts(scale: float) -> None:
+    topo = _scaled(_physical(), scale)
+    est = EstimatorModel(encoder_lead_s=0.006, uwb_lead_s=0.003, uwb_tick=2)
+    plant = LoopPlant(50.0, 0.05, 0.0, est)
+    phases = (0.0, 0.0053, 0.0121, 0.0167)
+    predicted = spectral_radius(_model(topo, 1.0, plant, phases))
+    times, spread = _run_production_loop(topo, 1.0, plant, phases, duration=40.0)
+    measured = _growth(times, spread, t0=10.0)
+    # the same to 1e-3/s in a test run; 0.01/s allows for the envelope fit
+    assert abs(measured - predicted.rightmost_real) < 0.01, (measured, predicted)
+    assert (measured < 0) == predicted.stable
+
+
+def test_the_margin_is_the_first_loss_of_stability_over_the_pieces() -> None:
+    topo = _physical()
+    plant = LoopPlant(50.0, 0.05, 0.0, EstimatorModel())
+    draw = timing_draws(topo.n, 0.02, 3)[2]
+    plants = with_timing((plant,) * topo.n, draw)
+
+    def build(s: float) -> LoopModel:
+        return LoopModel(_scaled(topo, s), K1, K2, 1.0, plants, LoopTiming(draw.phases))
+
+    res = delay_scale_margin(build, topo, draw.phases, 0.02, s_max=6.0)
+    assert res.below is not None and res.below.stable
+    assert res.at is not None and not res.at.stable
+    # stable everywhere below, on a grid finer than the pieces
+    for s in np.linspace(0.05, res.scale - 1e-6, 40):
+        assert spectral_radius(build(float(s))).stable, s
+    assert not spectral_radius(build(res.scale + 1e-6)).stable
