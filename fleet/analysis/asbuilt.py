@@ -39,6 +39,7 @@ from fleet.analysis.loop_model import (
     LoopPlant,
     LoopTiming,
     monodromy,
+    ntp_clock_errors,
     structural_vectors,
 )
 from fleet.analysis.stability import one_blas_thread
@@ -304,8 +305,10 @@ def _asbuilt_verdict(
         for zeta in _zetas(*zeta_range):
             def build(s: float, pl: tuple[LoopPlant, ...] = pl, zeta: float = zeta,
                       draw: TimingDraw = draw) -> LoopModel:
-                return LoopModel(_scaled(topo, s), k1, k2, zeta, pl,
-                                 LoopTiming(draw.phases), self_delay)  # type: ignore[arg-type]
+                scaled = _scaled(topo, s)
+                return LoopModel(scaled, k1, k2, zeta, pl, LoopTiming(draw.phases),
+                                 self_delay,  # type: ignore[arg-type]
+                                 clock_error=ntp_clock_errors(scaled))
             now = spectral_radius(build(1.0))
             if worst_now is None or now.radius > worst_now[0].radius:
                 worst_now = (now, zeta, draw.name)

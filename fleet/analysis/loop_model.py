@@ -56,6 +56,7 @@ __all__ = [
     "ages_at_use",
     "kalman_schedule",
     "monodromy",
+    "ntp_clock_errors",
     "structural_vectors",
 ]
 
@@ -122,6 +123,10 @@ class LoopModel:
     plants: tuple[LoopPlant, ...]
     timing: LoopTiming
     self_delay: SelfDelay = "matched"
+    # clock_error[i, j]: how much later than its true stamp robot i takes a State of j to
+    # be, once moved onto i's clock by the clock sync (None: no error; see
+    # ntp_clock_errors for what the agents' NTP-style sync makes of asymmetric links)
+    clock_error: FloatArray | None = None
 
     @property
     def period_s(self) -> float:
@@ -147,6 +152,27 @@ def _uwb_ticks(plant: LoopPlant) -> int:
             f"control periods (1/{plant.rate_hz:g} s)"
         )
     return ticks
+
+
+def ntp_clock_errors(topo: Topology) -> FloatArray:
+    """The clock error of the agents' NTP-style sync (fleet.net.clock_sync) when the
+    link delays are the true one-way delays: it assumes a symmetric path, so on a pair
+    linked both ways with delays ``d_ij`` (j -> i) and ``d_ji`` it puts j's stamps
+    ``(d_ij - d_ji) / 2`` late on i's clock. A direction no link uses carries the other
+    one's delay (as the demo's links do), so a pair linked one way has no error."""
+    d = topo.delays
+    both = (topo.adjacency > 0) & (topo.adjacency.T > 0)
+    out: FloatArray = np.where(both, (d - d.T) / 2.0, 0.0)
+    return out
+
+
+def _own_ages(model: LoopModel, ages: FloatArray) -> FloatArray:
+    """How far back robot i reads its own history for each link: the age at use less
+    the clock error on that link's stamps."""
+    if model.clock_error is None:
+        return ages
+    out: FloatArray = ages - model.clock_error
+    return out
 
 
 def ages_at_use(model: LoopModel) -> tuple[FloatArray, NDArray[np.int64]]:
@@ -380,8 +406,9 @@ def _layout(model: LoopModel, back: NDArray[np.int64], ages: FloatArray) -> _Lay
                 continue
             depth[j] = max(depth[j], int(back[i, j]) + 1)  # i reads j's tick k - m
             if model.self_delay == "matched":
-                # i reads its own estimates around k - ages/T: ticks k - l and k - l - 1
-                depth[i] = max(depth[i], math.floor(ages[i, j] / T + 1e-9) + 2)
+                # i reads its own estimates around k - age/T: ticks k - l and k - l - 1
+                own_age = max(0.0, _own_ages(model, ages)[i, j])
+                depth[i] = max(depth[i], math.floor(own_age / T + 1e-9) + 2)
     commands = [math.floor(p.dead_time_s / p.period_s) + 2 for p in model.plants]
     kalman = [p.estimator is not None for p in model.plants]
     start, size = [], 0
@@ -404,6 +431,7 @@ class _Step:
                  back: NDArray[np.int64], plans: Sequence[tuple[_TickPlan, ...] | None],
                  step: int) -> None:
         self.m, self.lay, self.ages, self.back = model, lay, ages, back
+        self.own_ages = _own_ages(model, ages)
         self.plans, self.step = plans, step
         self.cur: dict[int, Expr] = {}  # slots rewritten so far in this step
         self.done: set[int] = set()
@@ -479,7 +507,7 @@ class _Step:
             mb = int(self.back[i, j])
             xj, vj = self.neighbour_hist(j, mb, 0), self.neighbour_hist(j, mb, 1)
             if m.self_delay == "matched":
-                age = self.ages[i, j]
+                age = max(0.0, self.own_ages[i, j])
                 lb = math.floor(age / T + 1e-9)  # own ticks k - lb (newer) and k - lb - 1
                 frac = 1.0 - (age - lb * T) / T  # from tick k - lb - 1 towards k - lb
                 if frac >= 1.0 - 1e-12:

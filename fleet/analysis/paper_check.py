@@ -94,7 +94,11 @@ def eq5_rightmost(laplacian: FloatArray, k1: float, k2: float) -> tuple[float, f
     for sign in (1.0, -1.0):
         psi = np.kron(np.eye(n), a) + sign * np.kron(laplacian, b)
         ev = np.linalg.eigvals(psi)
-        ev = ev[np.abs(ev) > 1e-9]  # the double root at 0 (consensus)
+        # The double root at 0 (consensus) is a Jordan block: round-off of eps moves its
+        # two computed roots by about sqrt(eps |psi|), not eps (1.3e-8 with OpenBLAS's
+        # Haswell kernels), so that is the scale below which a root is that pair.
+        defective = 10.0 * np.sqrt(np.finfo(float).eps * np.linalg.norm(psi, 2))
+        ev = ev[np.abs(ev) > defective]
         out.append(float(ev.real.max()))
     return out[0], out[1]
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import heapq
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,7 @@ from fleet.analysis.loop_model import (
     LoopTiming,
     ages_at_use,
     monodromy,
+    ntp_clock_errors,
     structural_vectors,
 )
 from fleet.analysis.stability import char_system
@@ -65,6 +67,17 @@ def test_the_common_translation_is_a_fixed_point() -> None:
     phi, lay = monodromy(_model(topo, 1.0, plant, (0.0, 0.004, 0.011, 0.017)))
     e = structural_vectors(lay, topo.n)
     assert np.abs(phi @ e - e).max() < 1e-12
+
+
+def test_the_ntp_sync_errs_by_half_the_asymmetry_of_a_pair_linked_both_ways() -> None:
+    topo = _physical()
+    err = ntp_clock_errors(topo)
+    r1, r2 = topo.ids.index("r1"), topo.ids.index("r2")
+    # r2 -> r1 takes 82 ms, r1 -> r2 77 ms: r1 puts r2's stamps 2.5 ms late, r2 r1's early
+    assert err[r1, r2] == pytest.approx(0.0025)
+    assert err[r2, r1] == pytest.approx(-0.0025)
+    # every other pair is linked one way, and its other direction has the same delay
+    assert np.count_nonzero(err) == 2
 
 
 def test_the_age_at_use_is_the_delay_plus_the_wait_for_the_receivers_tick() -> None:
@@ -110,8 +123,10 @@ def test_fast_sampling_without_lag_tends_to_the_continuous_system(zeta: float) -
 
 def _run_production_loop(topo: Topology, zeta: float, plant: LoopPlant,
                          phases: tuple[float, ...], duration: float,
+                         clock_error: np.ndarray | None = None,
                          seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """The fleet's own controller and estimator on one axis, event by event.
+    """The fleet's own controller and estimator on one axis, event by event; a State of
+    j reaches i stamped ``clock_error[i, j]`` late, as a clock sync's error would move it.
 
     Returns the times of robot 0's ticks and the disagreement norm there (the spread of
     the true positions and velocities about their means)."""
@@ -181,8 +196,9 @@ def _run_production_loop(topo: Topology, zeta: float, plant: LoopPlant,
             push(t + T, 0, i, (0.0, 0.0, 0.0))
         elif kind == 1:  # a State of robot j arriving at robot i: the newest one wins
             j = int(payload[0])
-            latest[i][topo.ids[j]] = TimedState.of_floats(payload[1], payload[2], 0.0,
-                                                          payload[3], 0.0)
+            late = 0.0 if clock_error is None else float(clock_error[i, j])
+            latest[i][topo.ids[j]] = TimedState.of_floats(payload[1] + late, payload[2],
+                                                          0.0, payload[3], 0.0)
         else:  # robot i's tick
             k = tick_count[i]
             tick_count[i] += 1
@@ -245,14 +261,21 @@ def _growth(times: np.ndarray, spread: np.ndarray, t0: float) -> float:
 # at these scales the dominant mode is the oscillating disagreement; further below it
 # is the estimate's slow offset, which UWB corrects (0.015 of it a fix, about -0.15/s)
 # and which a run started from exact estimates does not excite
-@pytest.mark.parametrize("scale", [2.7, 3.2])
-def test_the_production_loop_grows_or_decays_as_the_spectrum_predicts(scale: float) -> None:
+@pytest.mark.parametrize(("scale", "late"), [(2.7, 0.0), (3.2, 0.0), (3.2, 0.015), (3.2, -0.015)])
+def test_the_production_loop_grows_or_decays_as_the_spectrum_predicts(
+    scale: float, late: float
+) -> None:
     topo = _scaled(_physical(), scale)
     est = EstimatorModel(encoder_lead_s=0.006, uwb_lead_s=0.003, uwb_tick=2)
     plant = LoopPlant(50.0, 0.05, 0.0, est)
     phases = (0.0, 0.0053, 0.0121, 0.0167)
-    predicted = spectral_radius(_model(topo, 1.0, plant, phases))
-    times, spread = _run_production_loop(topo, 1.0, plant, phases, duration=40.0)
+    # every State taken 15 ms late (or early) on the receiver's clock: a clock-sync
+    # error that moves the rate from +0.094/s to +0.013/s (or +0.171/s)
+    err = late * (topo.adjacency > 0) if late else None
+    model = replace(_model(topo, 1.0, plant, phases), clock_error=err)
+    predicted = spectral_radius(model)
+    times, spread = _run_production_loop(topo, 1.0, plant, phases, duration=40.0,
+                                         clock_error=err)
     measured = _growth(times, spread, t0=10.0)
     # the same to 1e-3/s in a test run; 0.01/s allows for the envelope fit
     assert abs(measured - predicted.rightmost_real) < 0.01, (measured, predicted)

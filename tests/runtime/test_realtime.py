@@ -67,12 +67,15 @@ def test_a_priority_out_of_range_is_refused_naming_it(bad: int) -> None:
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to become an unprivileged user")
 def test_an_unprivileged_user_gets_one_line_with_the_fix() -> None:
+    # The package is imported before the privileges are dropped: what is under test is
+    # the scheduling refusal, and a checkout in a private (0700) folder is not readable
+    # by the unprivileged user.
     code = (
         "import os, resource, sys\n"
-        "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n"
-        "os.setgroups([]); os.setgid(65534); os.setuid(65534)\n"
         "from fleet.errors import FleetError\n"
         "from fleet.runtime.realtime import make_thread_realtime\n"
+        "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n"
+        "os.setgroups([]); os.setgid(65534); os.setuid(65534)\n"
         "try:\n"
         "    make_thread_realtime(20)\n"
         "except FleetError as exc:\n"

@@ -94,6 +94,9 @@ def main() -> int:
     which.add_argument("--config", metavar="F", default="examples/paper_physical.toml")
     which.add_argument("--ring", type=int, metavar="N", help="the demo's ring of N robots")
     ap.add_argument("--ring-delay", type=float, default=0.1, metavar="S")
+    ap.add_argument("--shift", type=float, default=0.0, metavar="M",
+                    help="move every start this far in +x (the formation ends as far from "
+                    "the x = 0 wall: the guards then stay out of the oscillation)")
     ap.add_argument("--scales", metavar="LIST", help="comma list of delay scales to run")
     ap.add_argument("--bisect", action="store_true", help="bisect around the prediction")
     ap.add_argument("--steps", type=int, default=4, help="bisection runs after the bracket")
@@ -104,6 +107,10 @@ def main() -> int:
     args = ap.parse_args()
     cfg = at_zeta_one(ring_config(args.ring, delay_s=args.ring_delay) if args.ring
                       else load_config(args.config))
+    if args.shift:
+        cfg = cfg.model_copy(update={"robots": tuple(
+            r.model_copy(update={"start": (r.start[0] + args.shift, r.start[1])})
+            for r in cfg.robots)})
     pred = prediction(cfg, args.draws)
     print(f"as built: margin x{pred['delay_scale_margin']:.3f} (over {pred['draws']} "
           f"timing draws x{pred['margin_spread'][0]:.3f}..x{pred['margin_spread'][1]:.3f}; "
@@ -143,6 +150,7 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(
             {"config": args.config if not args.ring else f"ring {args.ring}",
+             "shift_m": args.shift,
              "prediction": pred, "runs": [asdict(r) for r in runs]}, indent=2))
     return 0
 

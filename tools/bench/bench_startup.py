@@ -3,7 +3,8 @@
     python tools/bench/bench_startup.py [--runs 10] [--module] [--json OUT]
 
 Runs ``python -c pass`` (the interpreter's own start-up, the floor), ``fleet --help``,
-``fleet analyze --config examples/paper_physical.toml`` and ``fleet sim --config
+``fleet analyze --config examples/paper_physical.toml`` (with ``--plant ideal`` and as
+built) and ``fleet sim --config
 examples/paper_physical.toml`` ``--runs`` times each, alternating (one of each per
 round, so that a burst of load on a shared machine hits every command alike), and prints
 per command the min/median/max wall-clock time, the same for the CPU time of the process
@@ -14,7 +15,7 @@ One untimed round comes first (disk caches). The children inherit the environmen
 with ``PYTHONDONTWRITEBYTECODE`` set and no ``__pycache__`` in the tree every run
 compiles fleet's modules anew; ``--pyc`` lets them write and use bytecode caches, as on a
 user's machine. Targets (median wall time): ``fleet --help`` under 0.2 s, ``fleet
-analyze`` under 0.6 s; exit 1 when one is missed.
+analyze --plant ideal`` under 0.6 s; exit 1 when one is missed.
 """
 
 from __future__ import annotations
@@ -34,7 +35,10 @@ REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = "examples/paper_physical.toml"
 # The commands' own exit codes that are not failures: 3 is "not stable / did not converge".
 OK_CODES = (0, 3)
-TARGETS_S = {"fleet --help": 0.2, "fleet analyze": 0.6}
+# The start-up target was set for fleet analyze on the continuous model (what it
+# computed then, and --plant ideal computes now); the as-built verdict's computation
+# comes on top of it (its figures in docs/analysis.md).
+TARGETS_S = {"fleet --help": 0.2, "fleet analyze --plant ideal": 0.6}
 
 
 @dataclass
@@ -70,6 +74,8 @@ def commands(module: bool) -> list[Timings]:
     return [
         Timings("python -c pass", [sys.executable, "-c", "pass"]),
         Timings("fleet --help", [*fleet, "--help"]),
+        Timings("fleet analyze --plant ideal",
+                [*fleet, "analyze", "--config", EXAMPLE, "--plant", "ideal"]),
         Timings("fleet analyze", [*fleet, "analyze", "--config", EXAMPLE]),
         Timings("fleet sim", [*fleet, "sim", "--config", EXAMPLE]),
     ]
