@@ -417,3 +417,41 @@ def test_config_from_dict() -> None:
 def test_parse_config_default_source() -> None:
     with pytest.raises(ConfigError, match=r"^<string>: robots: missing"):
         parse_config("")
+
+
+def test_plant_defaults_and_a_robots_override() -> None:
+    from fleet.analysis.asbuilt import plants_of
+
+    cfg = parse_config(
+        """
+[plant]
+dead_time_s = 0.002
+[[robots]]
+id = "r1"
+[[robots]]
+id = "r2"
+plant = { actuator_tau_s = 0.08, estimator = "exact" }
+""",
+        "plant.toml",
+    )
+    assert cfg.plant_of("r1").actuator_tau_s == 0.05  # the emulator's motor
+    assert cfg.plant_of("r1").dead_time_s == 0.002
+    assert cfg.plant_of("r2").actuator_tau_s == 0.08
+    assert cfg.plant_of("r2").dead_time_s == 0.002  # not overridden: [plant]'s
+    r1, r2 = plants_of(cfg)
+    assert r1.estimator is not None and r2.estimator is None
+    assert r2.actuator_tau_s == 0.08 and r1.rate_hz == 50.0
+
+
+@pytest.mark.parametrize(
+    ("text", "where"),
+    [
+        ("[plant]\nactuator_tau_s = -0.1", "plant.actuator_tau_s"),
+        ("[plant]\nestimator = \"magic\"", "plant.estimator"),
+        ("[plant]\nlag = 0.05", "plant.lag"),
+    ],
+)
+def test_impossible_plant_values_name_the_key(text: str, where: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_config(text + '\n[[robots]]\nid = "r1"\n', "bad.toml")
+    assert where in str(err.value) and "\n" not in str(err.value)
