@@ -305,7 +305,7 @@ def _asbuilt_verdict(
         for zeta in _zetas(*zeta_range):
             def build(s: float, pl: tuple[LoopPlant, ...] = pl, zeta: float = zeta,
                       draw: TimingDraw = draw) -> LoopModel:
-                scaled = _scaled(topo, s)
+                scaled = topo.with_delays(topo.delays * s)
                 return LoopModel(scaled, k1, k2, zeta, pl, LoopTiming(draw.phases),
                                  self_delay,  # type: ignore[arg-type]
                                  clock_error=ntp_clock_errors(scaled))
@@ -342,9 +342,6 @@ def _asbuilt_verdict(
         states=r.states,
     )
 
-
-def _scaled(topo: Topology, s: float) -> Topology:
-    return Topology(topo.ids, topo.adjacency, topo.delays * s)
 
 
 def plants_of(cfg: FleetConfig) -> tuple[LoopPlant, ...]:

@@ -46,7 +46,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from fleet.analysis.topology import Topology
-from fleet.control.estimator import EstimatorParams
+from fleet.control.estimator import EstimatorParams, _predict_axis, _update_axis
 
 __all__ = [
     "EstimatorModel",
@@ -232,12 +232,14 @@ def kalman_schedule(plant: LoopPlant, hyperperiod: int) -> tuple[_TickPlan, ...]
     # the converged covariance of a filter on the same rates when one is known: only
     # the measurement phases differ, and the recursion runs to its own fixed point.
     warm_key = (prm, T, uwb_every, hyperperiod)
-    P: Cov = _WARM_COVARIANCE.get(warm_key, (r_uwb, 0.0, prm.init_sigma_v**2))
+    # one axis of the agent's own filter ([p, w, P00, P01, P10, P11]); its mean stays 0,
+    # only the covariance recursion (the agent's own arithmetic) matters here
+    axis = list(_WARM_COVARIANCE.get(warm_key, (0.0, 0.0, r_uwb, 0.0, 0.0, prm.init_sigma_v**2)))
     t_filter = -T - est.encoder_lead_s  # the filter's own time, relative to tick 0
     plans: list[_TickPlan] = []
     previous: FloatArray | None = None
     for rep in range(5000):
-        start = P
+        start = tuple(axis)
         plans = []
         for s in range(hyperperiod):
             tick_t = (rep * hyperperiod + s) * T
@@ -246,27 +248,27 @@ def kalman_schedule(plant: LoopPlant, hyperperiod: int) -> tuple[_TickPlan, ...]
             t_enc = tick_t - est.encoder_lead_s
             dt = t_enc - t_filter
             if dt > _TIME_TOL:
-                P = _predict_cov(P, dt, q)
+                _predict_axis(axis, dt, 0.0, q)
                 t_filter = t_enc
             else:
                 dt = 0.0
-            S = P[2] + r_enc
-            gain = (P[1] / S, P[2] / S)
-            P = _joseph(P, 1, gain, r_enc)
+            S = axis[5] + r_enc
+            gain = (axis[3] / S, axis[5] / S)
+            _update_axis(axis, 1, 0.0, r_enc)
             updates.append(_Update("encoder", dt, gain, 0.0))
             if s % uwb_every == est.uwb_tick % uwb_every:
                 t_fix = tick_t - est.uwb_lead_s
                 if t_fix > t_filter + _TIME_TOL:
                     dt = t_fix - t_filter
-                    P = _predict_cov(P, dt, q)
+                    _predict_axis(axis, dt, 0.0, q)
                     t_filter = t_fix
                     lag, extra = 0.0, 0.0
                 else:
                     dt, lag = 0.0, t_filter - t_fix
-                    extra = P[2] * lag * lag
-                S = P[0] + r_uwb + extra
-                gain = (P[0] / S, P[1] / S)
-                P = _joseph(P, 0, gain, r_uwb + extra)
+                    extra = axis[5] * lag * lag
+                S = axis[2] + r_uwb + extra
+                gain = (axis[2] / S, axis[4] / S)
+                _update_axis(axis, 0, 0.0, r_uwb + extra)
                 updates.append(_Update("uwb", dt, gain, lag))
             plans.append(_TickPlan(tuple(updates), tick_t - t_filter))
         flat = np.array([g for p in plans for u in p.updates for g in u.gain])
@@ -280,37 +282,7 @@ def kalman_schedule(plant: LoopPlant, hyperperiod: int) -> tuple[_TickPlan, ...]
 # The converged covariance at a hyperperiod's start, per filter and rates: a starting
 # point only (kalman_schedule iterates to its own fixed point from it), so it changes how
 # long the schedule takes, never what it is.
-_WARM_COVARIANCE: dict[tuple[EstimatorParams, float, int, int], Cov] = {}
-
-
-Cov = tuple[float, float, float]  # a symmetric 2x2 covariance: (P00, P01, P11)
-
-
-def _predict_cov(P: Cov, dt: float, q: float) -> Cov:
-    """``F P F^T + Q`` of the constant-velocity model (the estimator's ``_predict_axis``)."""
-    p00, p01, p11 = P
-    return (
-        p00 + 2.0 * dt * p01 + dt * dt * p11 + q * dt**3 / 3.0,
-        p01 + dt * p11 + q * dt**2 / 2.0,
-        p11 + q * dt,
-    )
-
-
-def _joseph(P: Cov, comp: int, gain: tuple[float, float], r: float) -> Cov:
-    """``(I - K H) P (I - K H)^T + r K K^T`` for a measurement of component ``comp``."""
-    p00, p01, p11 = P
-    k0, k1 = gain
-    if comp == 0:
-        i00, i01, i10, i11 = 1.0 - k0, 0.0, -k1, 1.0
-    else:
-        i00, i01, i10, i11 = 1.0, -k0, 0.0, 1.0 - k1
-    m00, m01 = i00 * p00 + i01 * p01, i00 * p01 + i01 * p11
-    m10, m11 = i10 * p00 + i11 * p01, i10 * p01 + i11 * p11
-    return (
-        m00 * i00 + m01 * i01 + r * k0 * k0,
-        m00 * i10 + m01 * i11 + r * k0 * k1,
-        m10 * i10 + m11 * i11 + r * k1 * k1,
-    )
+_WARM_COVARIANCE: dict[tuple[EstimatorParams, float, int, int], tuple[float, ...]] = {}
 
 
 # --------------------------------------------------------------------------- the plant

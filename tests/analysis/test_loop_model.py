@@ -52,7 +52,7 @@ def _physical() -> Topology:
 
 
 def _scaled(topo: Topology, s: float) -> Topology:
-    return Topology(topo.ids, topo.adjacency, topo.delays * s)
+    return topo.with_delays(topo.delays * s)
 
 
 def _model(topo: Topology, zeta: float, plant: LoopPlant, phases: tuple[float, ...],
@@ -91,9 +91,8 @@ def test_the_age_at_use_is_the_delay_plus_the_wait_for_the_receivers_tick() -> N
                 d = topo.delays[i, j]
                 assert d < ages[i, j] <= d + T + 1e-12
                 # the State used was stamped at the sender's tick k - m
-                assert math.isclose((phases[i] - ages[i, j] - phases[j]) / T % 1.0, 0.0,
-                                    abs_tol=1e-9) or math.isclose(
-                    (phases[i] - ages[i, j] - phases[j]) / T % 1.0, 1.0, abs_tol=1e-9)
+                ticks = (phases[i] - ages[i, j] - phases[j]) / T
+                assert abs(ticks - round(ticks)) < 1e-9
 
 
 @pytest.mark.parametrize("zeta", [1.0, 2.0])
