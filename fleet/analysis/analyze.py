@@ -47,15 +47,9 @@ def plant_report(cfg: FleetConfig, model: PlantModel) -> dict[str, Any]:
 
 
 def _as_built_delays(cfg: FleetConfig, topo: Topology, ideal_margin: float) -> dict[str, Any]:
-    from fleet.analysis.asbuilt import asbuilt_verdict, plants_of
+    from fleet.analysis.asbuilt import config_verdict
 
-    # The walk over the delay scale ends a quarter past the ideal model's margin: the
-    # loop as built only adds lag to it, and past the cap the margin is a lower bound.
-    cap = min(SCALE_CAP, 1.25 * ideal_margin + 0.5) if math.isfinite(ideal_margin) else 20.0
-    v = asbuilt_verdict(
-        topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
-        plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap,
-    )
+    v = config_verdict(cfg, topo, ideal_margin)
     return {
         "model": "as_built",
         "stable": v.stable,

@@ -14,7 +14,9 @@ finds at its tick (``m = floor((s d + phi_j - phi_i) / T) + 1``), so the spectru
 between the scales where some ``m`` steps, and changes only there. The margin is found
 by walking those scales upward and evaluating each piece until the first unstable one:
 no monotonicity is assumed (a fleet may be unstable at one scale and stable at a larger
-one; the margin is the first loss of stability).
+one; the margin is the first loss of stability). Most pieces lie well inside the margin,
+and a norm of a power of the monodromy proves them stable without the eigenvalues
+(:func:`_certainly_stable`); the eigenvalues are taken where it cannot.
 
 Tick phases. The agents' tick phases (and the boards' encoder-report phases) are set by
 when each process started, so unless they are given the verdict is the worst over a
@@ -25,33 +27,37 @@ spread over the draws is reported beside it.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from fleet.analysis.loop_model import (
+    DelayScaledLoop,
     EstimatorModel,
     LoopModel,
     LoopPlant,
     LoopTiming,
     monodromy,
     ntp_clock_errors,
-    structural_vectors,
 )
-from fleet.analysis.stability import one_blas_thread
+from fleet.analysis.stability import SCALE_CAP, one_blas_thread
 from fleet.analysis.topology import Topology
 from fleet.config import FleetConfig
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 __all__ = [
     "LoopRadius",
     "MarginResult",
     "TimingDraw",
     "asbuilt_verdict",
+    "config_verdict",
     "delay_scale_margin",
+    "loop_radius",
     "plants_of",
     "spectral_radius",
     "timing_draws",
@@ -60,8 +66,6 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-# Above this many states the spectrum is taken with ARPACK instead of a dense eig.
-DENSE_LIMIT = 2500
 # The velocity mode's eigenvalue at 1 is dropped when it is this close to 1.
 UNIT_TOL = 1e-7
 
@@ -82,20 +86,22 @@ class LoopRadius:
         return self.radius < 1.0
 
 
-def _quotient_eigs(phi: FloatArray, e: FloatArray) -> NDArray[np.complex128]:
-    """Eigenvalues of ``phi`` on the quotient by its fixed vector ``e``: in coordinates
-    where ``e`` is the k-th axis (``e_k = 1``), ``phi`` is block triangular and the
-    quotient map is ``phi`` without row and column k, less ``e`` times row k."""
+def _quotient(phi: FloatArray, e: FloatArray) -> FloatArray:
+    """``phi`` on the quotient by its fixed vector ``e``: in coordinates where ``e`` is
+    the k-th axis (``e_k = 1``), ``phi`` is block triangular and the quotient map is
+    ``phi`` without row and column k, less ``e`` times row k."""
     k = int(np.argmax(np.abs(e)))
     keep = np.arange(len(e)) != k
     ek = e / e[k]
-    C = phi[np.ix_(keep, keep)] - np.outer(ek[keep], phi[k, keep])
-    return np.linalg.eigvals(C)
+    out: FloatArray = phi[np.ix_(keep, keep)] - np.outer(ek[keep], phi[k, keep])
+    return out
 
 
 def _sparse_eigs(phi: sp.csr_matrix, e: FloatArray, count: int) -> NDArray[np.complex128]:
     """The largest-modulus eigenvalues of ``phi`` with the fixed vector ``e`` deflated
     (Wielandt: ``phi - e g^T`` with ``g^T e = 1`` sends e's eigenvalue 1 to 0)."""
+    import scipy.sparse.linalg as spla  # 0.2 s to import: large fleets only
+
     g = e / float(e @ e)
     op = spla.LinearOperator(
         phi.shape, matvec=lambda x: phi @ x - e * float(g @ (phi @ x)), dtype=np.float64
@@ -105,16 +111,15 @@ def _sparse_eigs(phi: sp.csr_matrix, e: FloatArray, count: int) -> NDArray[np.co
     return vals
 
 
-def spectral_radius(model: LoopModel) -> LoopRadius:
-    """The loop's spectral radius off the consensus subspace (module doc)."""
-    phi, lay = monodromy(model)
-    n = model.topology.n
-    e = structural_vectors(lay, n)
-    if phi.shape[0] <= DENSE_LIMIT:
-        eigs = _quotient_eigs(phi.toarray(), e)
+def _radius(phi: FloatArray | sp.csr_matrix, e: FloatArray, matched: bool,
+            span: float) -> LoopRadius:
+    """The spectrum's verdict on a monodromy ``phi`` of ``span`` seconds with the common
+    translation ``e`` (module doc)."""
+    if isinstance(phi, np.ndarray):
+        eigs = np.linalg.eigvals(_quotient(phi, e))
     else:
         eigs = _sparse_eigs(phi, e, count=min(12, phi.shape[0] - 2))
-    if model.self_delay == "matched" and eigs.size:
+    if matched and eigs.size:
         k = int(np.argmin(np.abs(eigs - 1.0)))
         if abs(eigs[k] - 1.0) < UNIT_TOL:
             eigs = np.delete(eigs, k)
@@ -122,11 +127,60 @@ def spectral_radius(model: LoopModel) -> LoopRadius:
         return LoopRadius(0.0, 0j, -math.inf, 0.0, phi.shape[0])
     k = int(np.argmax(np.abs(eigs)))
     lam = complex(eigs[k])
-    span = model.hyperperiod * model.period_s
     radius = abs(lam)
     real = math.log(radius) / span if radius > 0 else -math.inf
     return LoopRadius(radius, lam, real, abs(math.atan2(lam.imag, lam.real)) / span,
                       phi.shape[0])
+
+
+def _certainly_stable(phis: FloatArray, e: FloatArray, matched: bool) -> NDArray[np.bool_]:
+    """For each of the stacked monodromies, True when its spectrum off the consensus
+    subspace lies inside the unit circle for sure, without an eigendecomposition: with
+    the velocity mode at 1 deflated (Wielandt), ``rho(D)^N <= ||D^N||``, and ``D^N``
+    takes a few squarings. False proves nothing (a slowly decaying or non-normal loop):
+    take the eigenvalues then."""
+    k = int(np.argmax(np.abs(e)))
+    keep = np.arange(len(e)) != k
+    ek = (e / e[k])[keep]
+    C = phis[:, keep][:, :, keep] - ek[None, :, None] * phis[:, k, keep][:, None, :]
+    ok = np.ones(len(C), dtype=bool)
+    if matched:
+        # the velocity mode's eigenvector, by one step of inverse iteration near 1
+        size = C.shape[1]
+        try:
+            x = np.linalg.solve(C - (1.0 + 1e-10) * np.eye(size), np.ones((len(C), size, 1)))
+        except np.linalg.LinAlgError:
+            return np.zeros(len(C), dtype=bool)
+        x = x[:, :, 0]
+        col = np.argmax(np.abs(x), axis=1)
+        x = x / x[np.arange(len(C)), col][:, None]
+        residual = np.linalg.norm(np.einsum("bij,bj->bi", C, x) - x, axis=1)
+        ok &= residual <= 1e-9 * np.linalg.norm(x, axis=1)
+        C = C.copy()
+        C[np.arange(len(C)), :, col] -= x
+    done = np.zeros(len(C), dtype=bool)
+    A = C
+    for _ in range(8):
+        A = A @ A
+        norms = np.linalg.norm(A, axis=(1, 2))
+        done |= norms < 1.0
+        if np.all(done | ~ok | ~(norms < 1e12)):
+            break
+    out: NDArray[np.bool_] = done & ok
+    return out
+
+
+def spectral_radius(model: LoopModel) -> LoopRadius:
+    """The loop's spectral radius off the consensus subspace (module doc)."""
+    phi, e = monodromy(model)
+    return _radius(phi, e, model.self_delay == "matched", model.hyperperiod * model.period_s)
+
+
+def loop_radius(loop: DelayScaledLoop, scale: float, zeta: float) -> LoopRadius:
+    """:func:`spectral_radius` of ``loop`` at one delay scale and zeta."""
+    phi, e = loop.monodromy(scale, zeta)
+    m = loop.model
+    return _radius(phi, e, m.self_delay == "matched", m.hyperperiod * m.period_s)
 
 
 # --------------------------------------------------------------------------- timings
@@ -187,48 +241,77 @@ class MarginResult:
     pieces: int
 
 
-def _breakpoints(topo: Topology, phases: Sequence[float], T: float, s_max: float) -> list[float]:
+def _breakpoints(topo: Topology, phases: Sequence[float], T: float, s_max: float) -> FloatArray:
     """The scales in (0, s_max] where some link's State index steps."""
-    points: set[float] = set()
-    for i in range(topo.n):
-        for j in range(topo.n):
-            d = topo.delays[i, j]
-            if topo.adjacency[i, j] == 0.0 or d <= 0.0:
-                continue
-            # s d + phi_j - phi_i = n T  ->  s = (n T + phi_i - phi_j) / d
-            off = phases[i] - phases[j]
-            m_lo = math.ceil(-off / T - 1e-12)
-            m_hi = math.floor((s_max * d - off) / T + 1e-12) + 1
-            for m in range(m_lo, m_hi + 1):
-                s = (m * T + off) / d
-                if 0.0 < s <= s_max:
-                    points.add(s)
-    return sorted(points)
+    ii, jj = np.nonzero((topo.adjacency != 0.0) & (topo.delays > 0.0))
+    phi = np.asarray(phases, dtype=float)
+    points = []
+    for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
+        d = float(topo.delays[i, j])
+        # s d + phi_j - phi_i = n T  ->  s = (n T + phi_i - phi_j) / d
+        off = phi[i] - phi[j]
+        m_lo = math.ceil(-off / T - 1e-12)
+        m_hi = math.floor((s_max * d - off) / T + 1e-12) + 1
+        s = (np.arange(m_lo, m_hi + 1) * T + off) / d
+        points.append(s[(s > 0.0) & (s <= s_max)])
+    if not points:
+        return np.zeros(0)
+    out: FloatArray = np.unique(np.concatenate(points))
+    return out
 
 
-def delay_scale_margin(
-    build: Callable[[float], LoopModel],
-    topo: Topology,
-    phases: Sequence[float],
-    period_s: float,
-    s_max: float = 20.0,
-) -> MarginResult:
-    """Walk the pieces of constant spectrum upward from scale 0 (module doc).
+# Pieces taken together by the margin walk: fewer numpy calls per piece, against the
+# pieces past the margin a batch works out for nothing (the physical experiment's
+# verdict: 0.34 s at 4, 0.43 at 8, 0.50 at 16, 0.75 at 32).
+WALK_BATCH = 4
 
-    ``build(scale)`` makes the model with every transport delay times ``scale``. At a
-    breakpoint the State index has already stepped (a State due exactly at the tick is
-    not used), so a piece starts at its breakpoint, and is evaluated a hair inside."""
-    points = _breakpoints(topo, phases, period_s, s_max)
-    starts = [0.0, *points]
-    below: LoopRadius | None = None
-    for k, s0 in enumerate(starts):
-        s_end = starts[k + 1] if k + 1 < len(starts) else s_max
-        probe = s0 + 1e-9 * max(1.0, s_end - s0) if k else min(1e-6, 0.5 * s_end)
-        r = spectral_radius(build(probe))
-        if not r.stable:
-            return MarginResult(s0, below, r, k + 1)
-        below = r
-    return MarginResult(math.inf, below, None, len(starts))
+
+def delay_scale_margin(loop: DelayScaledLoop, zeta: float, s_max: float | None = None,
+                       *, below: bool = True) -> MarginResult:
+    """Walk the pieces of constant spectrum upward from scale 0 (module doc) to
+    ``s_max`` (default: the loop's own).
+
+    At a breakpoint the State index has already stepped (a State due exactly at the tick
+    is not used), so a piece starts at its breakpoint, and is evaluated a hair inside.
+    Most pieces are far inside the margin and are passed on a norm bound
+    (:func:`_certainly_stable`), a batch of them at a time; the rest take the
+    eigenvalues, in order, up to the first unstable one. ``below=False`` leaves out the
+    radius of the last stable piece (one more spectrum)."""
+    s_max = loop.s_max if s_max is None else min(s_max, loop.s_max)
+    m = loop.model
+    matched = m.self_delay == "matched"
+    span = m.hyperperiod * m.period_s
+    points = _breakpoints(m.topology, m.timing.phases, loop.period_s, s_max)
+    starts = np.concatenate([[0.0], points])
+    ends = np.concatenate([points, [s_max]])
+    probes = np.where(np.arange(len(starts)) > 0,
+                      starts + 1e-9 * np.maximum(1.0, ends - starts),
+                      np.minimum(1e-6, 0.5 * ends))
+    last_probe: float | None = None
+    batch = WALK_BATCH if loop.dense else 1
+    for b0 in range(0, len(starts), batch):
+        chunk = probes[b0:b0 + batch]
+        if loop.dense:
+            phis, e = loop.monodromies(chunk, zeta)
+            sure = _certainly_stable(phis, e, matched)
+        else:
+            sure = np.zeros(len(chunk), dtype=bool)
+        for k in range(len(chunk)):
+            if not sure[k]:
+                if loop.dense:
+                    r = _radius(phis[k], e, matched, span)
+                else:
+                    r = loop_radius(loop, float(chunk[k]), zeta)
+                if not r.stable:
+                    return MarginResult(float(starts[b0 + k]),
+                                        _below(loop, last_probe, zeta, below), r, b0 + k + 1)
+            last_probe = float(chunk[k])
+    return MarginResult(math.inf, _below(loop, last_probe, zeta, below), None, len(starts))
+
+
+def _below(loop: DelayScaledLoop, probe: float | None, zeta: float, wanted: bool
+           ) -> LoopRadius | None:
+    return loop_radius(loop, probe, zeta) if wanted and probe is not None else None
 
 
 # --------------------------------------------------------------------------- the verdict
@@ -268,7 +351,7 @@ def asbuilt_verdict(
     self_delay: str = "matched",
     *,
     timing: TimingDraw | None = None,
-    draws: int = 4,
+    draws: int = 6,
     scale_cap: float = 20.0,
 ) -> AsBuiltVerdict:
     """Worst over zeta in ``zeta_range`` and over the timing draws (``timing`` given:
@@ -302,18 +385,18 @@ def _asbuilt_verdict(
     for draw in candidates:
         pl = with_timing(plants, draw)
         draw_margin = math.inf
+        loop = DelayScaledLoop(
+            LoopModel(topo, k1, k2, zeta_range[0], pl, LoopTiming(draw.phases),
+                      self_delay,  # type: ignore[arg-type]
+                      clock_error=ntp_clock_errors(topo)),
+            s_max=max(1.0, scale_cap),
+        )
         for zeta in _zetas(*zeta_range):
-            def build(s: float, pl: tuple[LoopPlant, ...] = pl, zeta: float = zeta,
-                      draw: TimingDraw = draw) -> LoopModel:
-                scaled = topo.with_delays(topo.delays * s)
-                return LoopModel(scaled, k1, k2, zeta, pl, LoopTiming(draw.phases),
-                                 self_delay,  # type: ignore[arg-type]
-                                 clock_error=ntp_clock_errors(scaled))
-            now = spectral_radius(build(1.0))
+            now = loop_radius(loop, 1.0, zeta)
             if worst_now is None or now.radius > worst_now[0].radius:
                 worst_now = (now, zeta, draw.name)
             cap = min(scale_cap, margin_best[0]) if timing is None else scale_cap
-            res = delay_scale_margin(build, topo, draw.phases, T, s_max=cap)
+            res = delay_scale_margin(loop, zeta, s_max=cap, below=False)
             draw_margin = min(draw_margin, res.scale)
             if res.scale < margin_best[0]:
                 margin_best = (res.scale, zeta, draw.name)
@@ -342,6 +425,20 @@ def _asbuilt_verdict(
         states=r.states,
     )
 
+
+
+def config_verdict(cfg: FleetConfig, topo: Topology | None = None,
+                   ideal_margin: float = math.inf) -> AsBuiltVerdict:
+    """The as-built verdict of a fleet file: its gains, zeta range, self delay and
+    ``[plant]``. Given the ideal model's margin, the walk over the delay scale ends a
+    quarter past it: the loop as built only adds lag to it, and past the cap the margin
+    is a lower bound."""
+    topo = topo or Topology.from_config(cfg)
+    cap = min(SCALE_CAP, 1.25 * ideal_margin + 0.5) if math.isfinite(ideal_margin) else 20.0
+    return asbuilt_verdict(
+        topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
+        plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap,
+    )
 
 
 def plants_of(cfg: FleetConfig) -> tuple[LoopPlant, ...]:

@@ -10,17 +10,25 @@ the configured delays under three constraints:
   configured delays, worst over zeta, at least ``min_decay`` (default: the
   configured gains' own decay rate when they are stable);
 * a speed limit: the peak speed of a simulated transient from the configured start
-  states, at ``zeta = noise_bound``, at most ``max_speed`` (the paper's robot: 1.2 m/s).
+  states, at ``zeta = noise_bound``, at most ``max_speed`` (the CLI's default: the
+  agents' own ``[safety] max_speed``).
 
-The search is a log grid around the configured gains, ranked by the exact
-margin, the best few refined and checked by simulation.
+The search is a log grid around the configured gains. On the loop as built
+(``plant="as_built"``, :mod:`fleet.analysis.asbuilt`) the grid is first ranked by the
+continuous model's exact margin, which takes milliseconds, and the best ``SHORTLIST``
+are ranked again by their as-built margin (a third of a second each); with
+``plant="ideal"`` the exact margin alone ranks them. The best few are then checked by
+simulation. The decay rate stays the continuous model's in both: it is the consensus's
+own speed, while the slowest mode of the loop as built is the estimator's UWB
+correction (about -0.15/s with the default filter), the same for any gains.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 
@@ -29,15 +37,18 @@ from fleet.analysis.topology import Topology
 from fleet.config import FleetConfig
 
 LEMMA2_SAFETY = 0.9
+# Grid points whose as-built margin is worked out (ranked by the continuous margin).
+SHORTLIST = 10
 
 
 @dataclass(frozen=True)
 class Candidate:
     k1: float
     k2: float
-    margin: float  # delay_scale_margin, worst over zeta
+    margin: float  # delay_scale_margin of the model searched on, worst over zeta
     decay: float  # -rightmost real part at the configured delays, worst over zeta
     peak_speed: float | None = None
+    ideal_margin: float | None = None  # the continuous model's, when ``margin`` is not
 
 
 @dataclass(frozen=True)
@@ -48,6 +59,7 @@ class Suggestion:
     max_speed: float
     evaluated: int
     reason: str  # why best is None, or a one-line summary
+    plant: Literal["as_built", "ideal"] = "ideal"
 
     @property
     def margin_gain(self) -> float | None:
@@ -72,6 +84,19 @@ def evaluate(topo: Topology, cfg: FleetConfig, k1: float, k2: float) -> Candidat
     return Candidate(k1, k2, margin, _decay(topo, cfg, k1, k2))
 
 
+def _as_built(topo: Topology, cfg: FleetConfig, c: Candidate) -> Candidate:
+    """``c`` with its margin on the loop as built (the continuous one kept beside it)."""
+    from fleet.analysis.asbuilt import config_verdict
+
+    v = config_verdict(cfg.with_gains(c.k1, c.k2), topo, c.margin)
+    margin = math.inf if v.capped else v.delay_scale_margin
+    return replace(c, margin=margin, ideal_margin=c.margin)
+
+
+def _rank(c: Candidate) -> tuple[float, float]:
+    return (-c.margin if math.isfinite(c.margin) else -1e300, -c.decay)
+
+
 def suggest_gains(
     cfg: FleetConfig,
     *,
@@ -79,6 +104,7 @@ def suggest_gains(
     max_speed: float = 1.2,
     peak_speed: Callable[[FleetConfig], float] | None = None,
     grid: int = 9,
+    plant: Literal["as_built", "ideal"] = "as_built",
 ) -> Suggestion:
     """Search (k1, k2) as described in the module docstring.
 
@@ -108,7 +134,10 @@ def suggest_gains(
                 topo, float(k1), float(k2), z_lo, cfg.fleet.noise_bound, cfg.fleet.self_delay
             )
             ranked.append(Candidate(float(k1), float(k2), margin, decay))
-    ranked.sort(key=lambda c: (-c.margin if math.isfinite(c.margin) else -1e300, -c.decay))
+    ranked.sort(key=_rank)
+    if plant == "as_built":
+        current = _as_built(topo, cfg, current)
+        ranked = sorted((_as_built(topo, cfg, c) for c in ranked[:SHORTLIST]), key=_rank)
     best: Candidate | None = None
     for cand in ranked[:8]:
         if peak_speed is None:
@@ -116,10 +145,10 @@ def suggest_gains(
             break
         v = peak_speed(cfg.with_gains(cand.k1, cand.k2))
         if v <= max_speed:
-            best = Candidate(cand.k1, cand.k2, cand.margin, cand.decay, v)
+            best = replace(cand, peak_speed=v)
             break
     if peak_speed is not None:
-        current = Candidate(k1c, k2c, current.margin, current.decay, peak_speed(cfg))
+        current = replace(current, peak_speed=peak_speed(cfg))
     if best is None:
         reason = (
             f"no gains on the search grid keep a decay rate >= {min_decay:.3g} 1/s"
@@ -130,4 +159,4 @@ def suggest_gains(
         reason = "the configured gains already have the largest margin on the grid"
     else:
         reason = "larger margin at no loss of convergence speed"
-    return Suggestion(current, best, min_decay, max_speed, evaluated, reason)
+    return Suggestion(current, best, min_decay, max_speed, evaluated, reason, plant)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from contextlib import nullcontext
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from fleet.cli.common import (
     EXIT_OK,
@@ -60,7 +60,9 @@ def _add_analyze(sub: Any) -> None:
         "(default) or the paper's continuous double integrator",
     )
     an.add_argument(
-        "--suggest", action="store_true", help="also search gains (k1, k2) with a larger margin"
+        "--suggest",
+        action="store_true",
+        help="also search gains (k1, k2) with a larger margin, on the model --plant names",
     )
     an.add_argument(
         "--min-decay",
@@ -72,9 +74,9 @@ def _add_analyze(sub: Any) -> None:
     an.add_argument(
         "--max-speed",
         type=positive(float),
-        default=1.2,
         metavar="V",
-        help="--suggest: peak robot speed allowed in the transient (m/s, default 1.2)",
+        help="--suggest: peak robot speed allowed in the transient (m/s; default: "
+        "[safety] max_speed, the agents' own limit)",
     )
     an.set_defaults(func=cmd_analyze)
 
@@ -135,8 +137,9 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     # The spinner only on a terminal: elsewhere it would draw nothing, and rich's Live
     # machinery is not worth importing for that.
     show = not args.json and err.is_terminal
+    plant: Literal["as_built", "ideal"] = "ideal" if args.plant == "ideal" else "as_built"
     with err.status("analysing", spinner="dots") if show else nullcontext():
-        report = analyze(cfg, plant="ideal" if args.plant == "ideal" else "as_built")
+        report = analyze(cfg, plant=plant)
     suggestion = None
     if args.suggest and report["spanning_tree"]:
         from fleet.analysis.gain_design import suggest_gains
@@ -145,8 +148,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             suggestion = suggest_gains(
                 cfg,
                 min_decay=args.min_decay,
-                max_speed=args.max_speed,
+                max_speed=args.max_speed if args.max_speed is not None
+                else cfg.safety.max_speed,
                 peak_speed=peak_speed_sim,
+                plant=plant,
             )
         report["suggested_gains"] = suggestion_json(suggestion)
     if args.json:
@@ -182,11 +187,14 @@ def suggestion_json(s: Suggestion) -> dict[str, Any]:
             "k1": c.k1,
             "k2": c.k2,
             "delay_scale_margin": finite_or_none(c.margin),
+            "ideal_delay_scale_margin": finite_or_none(c.ideal_margin)
+            if c.ideal_margin is not None else finite_or_none(c.margin),
             "decay_rate": c.decay,
             "peak_speed": c.peak_speed,
         }
 
     return {
+        "plant": s.plant,
         "current": cand(s.current),
         "best": cand(s.best),
         "margin_gain": s.margin_gain,

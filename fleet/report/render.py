@@ -134,19 +134,21 @@ def _plant_text(p: dict[str, Any]) -> str:
 
 
 def render_suggestion(s: Suggestion, out: Console) -> None:
-    t = Table(title="Gain design (maximise the delay margin)")
-    for col in ("", "k1", "k2", "delay scale margin", "decay rate 1/s", "peak speed m/s"):
+    model = "as built" if s.plant == "as_built" else "continuous model"
+    t = Table(title=f"Gain design (maximise the delay margin, {model})")
+    cols = ["", "k1", "k2", f"margin ({model})"]
+    if s.plant == "as_built":
+        cols.append("margin (continuous)")
+    cols += ["decay rate 1/s", "peak speed m/s"]
+    for col in cols:
         t.add_column(col, justify="right")
 
     def row(name: str, c: Any) -> None:
-        t.add_row(
-            name,
-            f"{c.k1:.3g}",
-            f"{c.k2:.3g}",
-            _num(c.margin, ".3f"),
-            _num(c.decay, ".3g"),
-            _num(c.peak_speed, ".3g"),
-        )
+        cells = [name, f"{c.k1:.3g}", f"{c.k2:.3g}", _num(c.margin, ".3f")]
+        if s.plant == "as_built":
+            cells.append(_num(c.ideal_margin, ".3f"))
+        cells += [_num(c.decay, ".3g"), _num(c.peak_speed, ".3g")]
+        t.add_row(*cells)
 
     row("configured", s.current)
     if s.best is not None:
@@ -155,9 +157,12 @@ def render_suggestion(s: Suggestion, out: Console) -> None:
     gain = s.margin_gain
     growth = f" — margin x{gain:.2f}" if gain is not None else ""
     out.print(
-        f"{s.reason}{growth} (decay rate >= {s.min_decay:.3g} 1/s, peak speed <= "
-        f"{s.max_speed:g} m/s, {s.evaluated} gain pairs evaluated)"
+        f"{s.reason}{growth} (decay rate of the continuous model >= {s.min_decay:.3g} 1/s, "
+        f"peak speed <= {s.max_speed:g} m/s, {s.evaluated} gain pairs evaluated)"
     )
+    if s.best is not None and s.best.margin > s.current.margin:
+        out.print(f"To use them, set in the fleet file: [gains] k1 = {s.best.k1:.4g}, "
+                  f"k2 = {s.best.k2:.4g}; then run fleet analyze again.", markup=False)
 
 
 def render_sim(r: dict[str, Any], out: Console, source: str) -> None:

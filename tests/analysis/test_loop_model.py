@@ -21,12 +21,15 @@ import numpy as np
 import pytest
 
 from fleet.analysis.asbuilt import (
+    _certainly_stable,
     delay_scale_margin,
+    loop_radius,
     spectral_radius,
     timing_draws,
     with_timing,
 )
 from fleet.analysis.loop_model import (
+    DelayScaledLoop,
     EstimatorModel,
     LoopModel,
     LoopPlant,
@@ -34,7 +37,6 @@ from fleet.analysis.loop_model import (
     ages_at_use,
     monodromy,
     ntp_clock_errors,
-    structural_vectors,
 )
 from fleet.analysis.stability import char_system
 from fleet.analysis.stability import delay_scale_margin as continuous_margin
@@ -64,8 +66,7 @@ def _model(topo: Topology, zeta: float, plant: LoopPlant, phases: tuple[float, .
 def test_the_common_translation_is_a_fixed_point() -> None:
     topo = _physical()
     plant = LoopPlant(50.0, 0.05, 0.003, EstimatorModel(encoder_lead_s=0.007, uwb_lead_s=0.002))
-    phi, lay = monodromy(_model(topo, 1.0, plant, (0.0, 0.004, 0.011, 0.017)))
-    e = structural_vectors(lay, topo.n)
+    phi, e = monodromy(_model(topo, 1.0, plant, (0.0, 0.004, 0.011, 0.017)))
     assert np.abs(phi @ e - e).max() < 1e-12
 
 
@@ -290,10 +291,42 @@ def test_the_margin_is_the_first_loss_of_stability_over_the_pieces() -> None:
     def build(s: float) -> LoopModel:
         return LoopModel(_scaled(topo, s), K1, K2, 1.0, plants, LoopTiming(draw.phases))
 
-    res = delay_scale_margin(build, topo, draw.phases, 0.02, s_max=6.0)
+    loop = DelayScaledLoop(build(1.0), s_max=6.0)
+    res = delay_scale_margin(loop, 1.0)
     assert res.below is not None and res.below.stable
     assert res.at is not None and not res.at.stable
-    # stable everywhere below, on a grid finer than the pieces
+    # stable everywhere below, on a grid finer than the pieces, each model built anew
     for s in np.linspace(0.05, res.scale - 1e-6, 40):
         assert spectral_radius(build(float(s))).stable, s
     assert not spectral_radius(build(res.scale + 1e-6)).stable
+
+
+def test_one_assembly_serves_every_scale_and_zeta() -> None:
+    """The loop assembled once with the law left open gives, at any scale and zeta, the
+    spectrum of the model built anew at that scale (its delays and clock errors)."""
+    topo = _physical()
+    plant = LoopPlant(50.0, 0.05, 0.004, EstimatorModel(encoder_lead_s=0.009, uwb_tick=3))
+    phases = (0.0, 0.0131, 0.0042, 0.0177)
+    err = ntp_clock_errors(topo)
+    loop = DelayScaledLoop(LoopModel(topo, K1, K2, 1.0, (plant,) * 4, LoopTiming(phases),
+                                     clock_error=err), s_max=4.0)
+    for s, zeta in ((0.3, 1.0), (1.7, 1.5), (3.9, 2.0)):
+        fresh = LoopModel(_scaled(topo, s), K1, K2, zeta, (plant,) * 4, LoopTiming(phases),
+                          clock_error=err * s)
+        assert loop_radius(loop, s, zeta).radius == pytest.approx(
+            spectral_radius(fresh).radius, abs=1e-12)
+
+
+def test_the_norm_bound_never_passes_an_unstable_piece() -> None:
+    topo = _physical()
+    plant = LoopPlant(50.0, 0.05, 0.0, EstimatorModel())
+    draw = timing_draws(topo.n, 0.02, 3)[1]
+    loop = DelayScaledLoop(LoopModel(topo, K1, K2, 1.0, with_timing((plant,) * 4, draw),
+                                     LoopTiming(draw.phases)), s_max=5.0)
+    scales = np.linspace(0.01, 5.0, 60)
+    phis, e = loop.monodromies(scales, 2.0)
+    sure = _certainly_stable(phis, e, matched=True)
+    radii = np.array([loop_radius(loop, float(s), 2.0).radius for s in scales])
+    assert not np.any(sure & (radii >= 1.0))
+    # and it does pass the pieces well inside the margin, which is what makes it pay
+    assert sure[radii < 0.99].mean() > 0.9
