@@ -1,8 +1,9 @@
-"""``fleet ping``, ``fleet monitor``, ``fleet demo`` and ``fleet router``: operating a
-fleet, by surveying and watching a running one (:mod:`fleet.net.survey`,
-:mod:`fleet.ops.ping_report`, :mod:`fleet.ops.monitor`), running a whole one on emulated
-hardware (:mod:`fleet.ops.demo`), or relaying its Zenoh traffic between hosts
-(:mod:`fleet.net.router`).
+"""``fleet ping``, ``fleet monitor``, ``fleet demo``, ``fleet router`` and ``fleet
+identify``: operating a fleet, by surveying and watching a running one
+(:mod:`fleet.net.survey`, :mod:`fleet.ops.ping_report`, :mod:`fleet.ops.monitor`), running
+a whole one on emulated hardware (:mod:`fleet.ops.demo`), relaying its Zenoh traffic
+between hosts (:mod:`fleet.net.router`), or measuring one robot's actuator lag and dead
+time on its motor board while the fleet is stopped (:mod:`fleet.ops.identify`).
 """
 
 from __future__ import annotations
@@ -16,9 +17,11 @@ from typing import Any
 
 from fleet.cli.analysis import peak_speed_sim, suggestion_json
 from fleet.cli.common import (
+    EXIT_ERROR,
     EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_UNSTABLE,
+    EXIT_USAGE,
     add_config,
     add_zenoh_flags,
     console,
@@ -32,16 +35,23 @@ from fleet.cli.common import (
 )
 from fleet.errors import ConfigError, FleetError
 
-__all__ = ["add_parsers", "cmd_demo", "cmd_monitor", "cmd_ping", "cmd_router"]
+__all__ = ["add_parsers", "cmd_demo", "cmd_identify", "cmd_monitor", "cmd_ping", "cmd_router"]
+
+# fleet.ops.identify's defaults, repeated so that building the parser imports nothing of it
+# (tests/ops/test_identify.py checks that they agree)
+IDENTIFY_SPEED_MPS = 0.1
+IDENTIFY_HOLD_S = 0.75
+IDENTIFY_HOLD_MAX_S = 5.0
 
 
 def add_parsers(sub: Any) -> None:
-    """Register ``ping``, ``monitor``, ``demo`` and ``router`` on ``sub``, the ``fleet``
-    parser's subparsers."""
+    """Register ``ping``, ``monitor``, ``demo``, ``router`` and ``identify`` on ``sub``,
+    the ``fleet`` parser's subparsers."""
     _add_ping(sub)
     _add_monitor(sub)
     _add_demo(sub)
     _add_router(sub)
+    _add_identify(sub)
 
 
 def _add_ping(sub: Any) -> None:
@@ -203,6 +213,73 @@ def _add_router(sub: Any) -> None:
     rt.add_argument("--duration", type=positive(float), metavar="SECONDS",
                     help="stop after this long (default: until Ctrl-C)")
     rt.set_defaults(func=cmd_router)
+
+
+def _hold(text: str) -> float:
+    value: float = positive(float)(text)
+    if value > IDENTIFY_HOLD_MAX_S:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: at most {IDENTIFY_HOLD_MAX_S:g} s (the test is four holds long)"
+        )
+    return value
+
+
+def _add_identify(sub: Any) -> None:
+    idf = sub.add_parser(
+        "identify",
+        help="measure one robot's actuator lag and dead time with a short step test "
+        "(the fleet stopped)",
+        description="Measure robot ID's actuator time constant (tau) and dead time for "
+        "[plant] with a short step test on its motor board: the robot spins in place, its "
+        "wheels stepping 0 -> +w -> 0 -> -w -> 0 at --speed rim speed, each step held "
+        "--hold seconds (3.3 s in all by default), with the board's watchdog fed; a "
+        "first-order lag plus dead time is fitted to every wheel's speeds from the "
+        "encoder reports (200 Hz) and printed with its standard error, beside the "
+        "robot's [plant] values. The dead time runs from the host's write to the wheels' "
+        "response, so it includes the serial path. First it listens 1 s on the fleet's "
+        "Zenoh (as fleet monitor joins) and refuses (exit 2) while any agent of the fleet "
+        "runs; also for an unknown robot, a motor port that cannot be opened or is "
+        '"sim" without --motor, an engaged e-stop without --release-estop. The wheels '
+        "are zeroed at the end, and on Ctrl-C or an error also the e-stop engaged (exit "
+        "130 for Ctrl-C). --write stores the values in the robot's plant = {...} in the "
+        "fleet file. Exit 1, with the reason, when the fit is not credible (the wheels "
+        "did not move, a wheel turned the wrong way, a lag too long for --hold, a "
+        "response that is not first-order).",
+    )
+    add_config(idf)
+    idf.add_argument("--robot", required=True, metavar="ID", help="the robot to measure")
+    idf.add_argument(
+        "--motor", metavar="DEV",
+        help="its motor board device or pyserial URL (default: the robot's motor; needed "
+        "when that is \"sim\": the path fleet emulate prints)",
+    )
+    idf.add_argument(
+        "--speed", type=positive(float), default=IDENTIFY_SPEED_MPS, metavar="M/S",
+        help=f"the wheels' rim speed during the steps, at most [safety] max_speed (default "
+        f"{IDENTIFY_SPEED_MPS:g}; the robot turns at speed / base radius)",
+    )
+    idf.add_argument(
+        "--hold", type=_hold, default=IDENTIFY_HOLD_S, metavar="SECONDS",
+        help=f"how long each of the four steps is held, at most {IDENTIFY_HOLD_MAX_S:g} "
+        f"(default {IDENTIFY_HOLD_S:g}; give at least 3 tau)",
+    )
+    idf.add_argument(
+        "--write", action="store_true",
+        help="write the fitted actuator_tau_s and dead_time_s into the robot's plant = "
+        "{...} in the --config file (rewritten with every key, comments not kept), when "
+        "the fit is credible",
+    )
+    idf.add_argument(
+        "--release-estop", action="store_true",
+        help="release the board's e-stop if it is engaged (the robot is clear to spin)",
+    )
+    idf.add_argument(
+        "--no-fleet-check", action="store_true",
+        help="do not listen for running agents first (only when the fleet's Zenoh cannot "
+        "be reached and you know no agent runs)",
+    )
+    add_zenoh_flags(idf, tool=True)
+    idf.set_defaults(func=cmd_identify)
 
 
 _SURVEY_FLAGS = {"samples": "-n/--samples", "warmup_s": "-w/--warmup", "size": "-s/--size",
@@ -421,4 +498,75 @@ def cmd_router(args: argparse.Namespace) -> int:
                           + (f" (-{', '.join(went)})" if went else ""), highlight=False)
                 known = now
             stop.wait(0.5)
+    return EXIT_OK
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    import sys
+
+    from fleet.ops.identify import (
+        FleetCheck,
+        IdentifyRefusedError,
+        StepPlan,
+        check_fleet_idle,
+        identify_robot,
+        motor_url_of,
+        render,
+        to_json,
+        write_plant,
+        written_values,
+    )
+
+    cfg = load(args)
+    if args.robot not in cfg.robot_ids:
+        raise ConfigError(
+            str(args.config), "robots",
+            f"no robot {args.robot!r}; the robots are {', '.join(cfg.robot_ids)}",
+        )
+    if args.speed > cfg.safety.max_speed:
+        raise ConfigError(
+            "--speed", "", f"{args.speed:g} m/s is above [safety] max_speed "
+            f"{cfg.safety.max_speed:g} m/s of {args.config}; give a smaller --speed",
+        )
+
+    def moving(plan: StepPlan) -> None:
+        # A safety notice, on stderr also with --json: the robot is about to turn. A plain
+        # print: a note is one line, and rich would wrap it at the terminal width.
+        print(f"fleet identify {args.robot}: the wheels turn now for {plan.duration_s:.1f} s "
+              f"(spinning in place at ±{plan.speed_mps:g} m/s rim speed); Ctrl-C stops them",
+              file=sys.stderr, flush=True)
+
+    try:
+        motor_url = motor_url_of(cfg, args.robot, args.motor)
+        with stop_on_signals() as stop:
+            check = FleetCheck(checked=False)
+            if not args.no_fleet_check:
+                check = check_fleet_idle(cfg, zenoh_from_args(args, cfg), stop)
+            if stop.is_set():
+                print("fleet identify: interrupted before the test; nothing moved",
+                      file=sys.stderr)
+                return EXIT_INTERRUPTED
+            result = identify_robot(
+                cfg, args.robot, motor_url, stop, speed_mps=args.speed, hold_s=args.hold,
+                release_estop=args.release_estop, fleet_check=check, on_moving=moving,
+            )
+    except IdentifyRefusedError as exc:
+        print(f"fleet identify: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if result.recording.interrupted:
+        print("fleet identify: interrupted; the wheels are stopped and the e-stop engaged "
+              "(fleet agent --release-estop releases it)", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if args.write and result.credible and result.fit is not None:
+        write_plant(args.config, args.robot, written_values(result.fit))
+        result.written = str(args.config)
+    if args.json:
+        emit_json(to_json(result))
+    else:
+        render(result, console())
+    if not result.credible:
+        note = " (nothing written)" if args.write else ""
+        print(f"fleet identify: the fit is not credible: {'; '.join(result.problems)}{note}",
+              file=sys.stderr)
+        return EXIT_ERROR
     return EXIT_OK

@@ -20,6 +20,7 @@ from fleet.cli.common import (
     add_zenoh_flags,
     console,
     load,
+    non_negative,
     non_negative_int,
     positive,
     stop_on_signals,
@@ -34,6 +35,10 @@ if TYPE_CHECKING:
     from sim_hw.emulator import FleetEmulator
 
 __all__ = ["add_parsers", "cmd_agent", "cmd_emulate"]
+
+# sim_hw.world.WorldConfig's motor_time_constant_s, repeated so that building the parser
+# imports no sim_hw (tests/ops/test_identify.py checks that they agree)
+MOTOR_LAG_S = 0.05
 
 
 def add_parsers(sub: Any) -> None:
@@ -85,6 +90,15 @@ def _add_emulate(sub: Any) -> None:
         type=positive(float),
         metavar="SECONDS",
         help="stop after this many wall-clock seconds (default: run until Ctrl-C)",
+    )
+    em.add_argument(
+        "--motor-lag",
+        type=non_negative,
+        default=MOTOR_LAG_S,
+        metavar="SECONDS",
+        help=f"the emulated motors' first-order time constant: each wheel follows its "
+        f"setpoint with this lag (default {MOTOR_LAG_S:g}, [plant] actuator_tau_s's "
+        "default; 0 = no lag; fleet identify measures it)",
     )
     em.add_argument(
         "--control-file",
@@ -221,7 +235,9 @@ def _build_emulator(
             "robots",
             f'no robot has motor = "{SIM_DEVICE}" or uwb = "{SIM_DEVICE}"; nothing to emulate',
         )
-    world_config = WorldConfig(anchors=tuple(a.pos for a in cfg.uwb.anchors))
+    world_config = WorldConfig(
+        anchors=tuple(a.pos for a in cfg.uwb.anchors), motor_time_constant_s=args.motor_lag
+    )
     try:
         starts, shift = shift_into_room([r.start for r in robots], world_config)
     except ValueError as exc:
