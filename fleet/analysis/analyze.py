@@ -102,6 +102,7 @@ def analyze(
         "delays": {"stable": None, "rightmost_real": None, "delay_scale_margin": None},
         "ideal": {"stable": None, "rightmost_real": None, "delay_scale_margin": None},
         "plant": plant_report(cfg, plant),
+        "delay_input": "configured",
     }
     if not spanning:
         report["reason"] = (

@@ -87,9 +87,10 @@ def _add_ping(sub: Any) -> None:
     )
     pg.add_argument(
         "--delay-estimate", choices=["rtt", "half_rtt", "clock"],
-        help="the one-way delay tau is built on: the whole RTT (conservative), RTT/2 "
-        "(symmetric links), or t4-t3 (externally synchronised clocks); default: "
-        "[survey] delay_estimate, rtt",
+        help="the one-way delay the verdict judges: RTT/2 (the NTP estimate, right on "
+        "symmetric links), the whole RTT (covers any asymmetry, doubles a symmetric link), "
+        "or t4-t3 (externally synchronised clocks); default: [survey] delay_estimate, "
+        "half_rtt",
     )
     pg.add_argument(
         "--timeout", type=positive(float), metavar="SECONDS",
@@ -356,10 +357,12 @@ def cmd_ping(args: argparse.Namespace) -> int:
         from fleet.analysis.gain_design import suggest_gains
         from fleet.analysis.margin import with_delays
 
-        measured = {(r["from"], r["to"]): r["tau_s"] for r in report["links"]}
+        # the gains for the delays the verdict judged (fleet.analysis.margin)
+        measured = {(r["from"], r["to"]): r["delay_s"] for r in report["link_delays"]}
         show = not args.json and err.is_terminal  # as the survey's progress bar
         with err.status("searching gains", spinner="dots") if show else nullcontext():
-            suggestion = suggest_gains(with_delays(cfg, measured), peak_speed=peak_speed_sim)
+            suggestion = suggest_gains(with_delays(cfg, measured), peak_speed=peak_speed_sim,
+                                       max_speed=cfg.safety.max_speed)
         report["suggested_gains"] = suggestion_json(suggestion)
     if args.json:
         emit_json(report)

@@ -538,15 +538,16 @@ class SafetySection(BaseModel):
 class SurveySection(BaseModel):
     """``[survey]``: how ``fleet ping`` reads its measurements (:mod:`fleet.ops.ping_report`).
 
-    ``delay_estimate``: the one-way delay a link's tau is built on: ``"rtt"`` the whole
-    round trip (conservative: covers any asymmetry; the paper's reading), ``"half_rtt"``
-    (right on symmetric links only), ``"clock"`` (t4 - t3: only for clocks synchronised
-    externally, by chrony or PTP, or one host).
+    ``delay_estimate``: the one-way delay the verdict judges: ``"half_rtt"`` (the
+    default: the NTP estimate, right on symmetric links, off by half the asymmetry
+    otherwise), ``"rtt"`` the whole round trip (covers any asymmetry, but doubles a
+    symmetric link: it judges the paper's safe physical experiment unsafe), ``"clock"``
+    (t4 - t3: only for clocks synchronised externally, by chrony or PTP, or one host).
     """
 
     model_config = _MODEL_CONFIG
 
-    delay_estimate: Literal["rtt", "half_rtt", "clock"] = "rtt"
+    delay_estimate: Literal["rtt", "half_rtt", "clock"] = "half_rtt"
     samples: Annotated[int, Strict(), Field(ge=1, le=1000)] = 20
     rate_hz: Annotated[Number, Field(gt=0, le=200)] = 25.0
 

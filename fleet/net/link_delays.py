@@ -9,11 +9,12 @@ For the link j -> i (i uses j's States), robot i's survey holds PING exchanges
 
 and the one-way delay used for the verdict depends on ``delay_estimate``:
 
-* ``"rtt"``: the whole RTT (the default: the paper's conservative reading of its PING
-  figures; it covers any asymmetry, since neither direction can exceed the round trip);
-* ``"half_rtt"``: RTT / 2, the NTP estimate: right on a symmetric link, off by half the
-  asymmetry otherwise, and without shared clocks nothing can tell (the asymmetry hides
-  in the clock offset);
+* ``"half_rtt"``: RTT / 2, the NTP estimate (the default): right on a symmetric link,
+  off by half the asymmetry otherwise, and without shared clocks nothing can tell (the
+  asymmetry hides in the clock offset);
+* ``"rtt"``: the whole RTT (the paper's conservative reading of its PING figures; it
+  covers any asymmetry, since neither direction can exceed the round trip, but doubles
+  a symmetric link);
 * ``"clock"``: t4 - t3, for fleets whose clocks are synchronised externally (chrony,
   PTP, or one host): each direction's own delay. A negative delay either way means the
   clocks are not synchronised, and is refused (:data:`CLOCK_SLACK_MS`).
@@ -21,6 +22,9 @@ and the one-way delay used for the verdict depends on ``delay_estimate``:
 The worst (largest) sample is taken, as the paper takes the maximum delay. Then
 
     tau_ij = one-way delay + sampling period of j (1 / rate_hz) + processing time of i
+
+(the effective delay of the paper's continuous model; the verdict itself takes the
+one-way delay, :mod:`fleet.analysis.margin`, and adds the wait for the tick in its model)
 
 The sampling term is the paper's missing one: j publishes once a period and i's
 control step is not in phase with it, so the newest State i can use is up to one

@@ -441,19 +441,21 @@ def _recording(fleet: LocalFleet) -> dict[str, Any] | None:
 def _verdict_for(
     cfg: FleetConfig, ages: dict[tuple[str, str], float]
 ) -> dict[str, Any] | None:
-    """``fleet analyze``'s ``delays`` verdict with each link's delay replaced by the age
-    at use its receiver measured (links without a measurement keep their delay)."""
+    """``fleet analyze``'s ``delays`` verdict with each link's delay replaced by the one
+    its receiver's ages at use give (:mod:`fleet.analysis.margin`; links without a
+    measurement keep their configured delay)."""
     from fleet.analysis.margin import VERDICT_KEYS, analyze_measured
 
     if not ages:
         return None
     try:
-        verdict = analyze_measured(cfg, ages).get("delays")
+        verdict = analyze_measured(cfg, ages, "age_at_use").get("delays")
     except FleetError:
         return None
     if not isinstance(verdict, dict):
         return None
-    return {k: verdict.get(k) for k in VERDICT_KEYS}
+    return {**{k: verdict.get(k) for k in VERDICT_KEYS}, "delay_input": "age_at_use",
+            "plant": "as_built"}
 
 
 def _round(value: float | None, digits: int = 4) -> float | None:
@@ -493,9 +495,10 @@ def _print_summary(summary: dict[str, Any], err: Console) -> None:
     if v:
         margin = v.get("delay_scale_margin")
         err.print(
-            "verdict for the measured ages: "
+            "verdict on the ages at use (the loop as built, each link's age less half a "
+            "period as its transport delay): "
             + ("[green]stable[/]" if v.get("stable") else "[red]not stable[/]")
-            + ("" if margin is None else f", every age may grow x{margin:.2f}"),
+            + ("" if margin is None else f", every delay may grow x{margin:.2f}"),
             highlight=False,
         )
     rec = summary.get("recording")

@@ -4,18 +4,21 @@ the formation error, every robot's safety and arming state.
 :class:`FleetMonitor` joins the fleet as a tool (a :class:`~fleet.net.bus.Bus` without a
 robot id: it publishes nothing), keeps the latest diag (``<prefix>/<id>/diag``, once a
 second, :mod:`fleet.net.diag`) and the latest pose (``<prefix>/<id>/pose``, ~10 Hz) of every
-robot, and once a second, in its own thread (never in a Zenoh callback: a verdict is
-~0.07 s of CPU for 4 robots, more for large fleets), judges the fleet's measured delays
-with :func:`fleet.analysis.margin.analyze_measured`, as ``fleet ping``, ``fleet demo`` and the
-agents' arming check do. :meth:`FleetMonitor.snapshot` is everything as one JSON-able
-dict (``fleet monitor --json``); :func:`render` and :func:`one_line` draw it.
+robot, and once a second, in its own thread (never in a Zenoh callback: the as-built
+verdict is ~0.4 s of CPU for 4 robots, more for large fleets), judges the fleet's
+measured delays with :func:`fleet.analysis.margin.analyze_measured`, as ``fleet ping`` and
+``fleet demo`` do. :meth:`FleetMonitor.snapshot` is everything as one JSON-able dict
+(``fleet monitor --json``); :func:`render` and :func:`one_line` draw it.
 
-The delays. Each agent's diag carries, per in-link j -> i, ``tau_ms``: the largest age at
-use of j's States over the last second plus the agent's own step time (p99), the
-effective delay tau_ij of the link (:mod:`fleet.runtime.arming`). A link is *unmeasured* until
-its receiver has reported a tau, and again when the receiver's last diag is older than
-:data:`STALE_S`; while any link is unmeasured the verdict is unknown (``stable`` null),
-as strict arming counts it.
+The delays. Each agent's diag carries, per in-link j -> i, ``age_ms``: the mean age at
+use of j's States over the last second, and ``tau_ms``: the largest age plus the agent's
+own step time (p99), the effective delay the agents' arming check judges
+(:mod:`fleet.runtime.arming`). The verdict here takes the mean age as an age at use (the
+transport delay is it less half a period: ``delay_ms``) on the loop as built, and is
+judged again only when some link's age moves by :data:`REJUDGE_S`. A link is
+*unmeasured* until its receiver has reported an age, and again when the receiver's last
+diag is older than :data:`STALE_S`; while any link is unmeasured the verdict is unknown
+(``stable`` null), as strict arming counts it.
 
 The share of the margin, per link. The verdict gives ``delay_scale_margin`` s for the
 measured vector of delays: every delay may grow by the same factor s before the fleet
@@ -36,7 +39,8 @@ verdict, and among the links of one fleet the slow ones stand out. Unmeasured li
 ``uniform_share`` alone. A fleet unstable at any delay (s = 0, or no spanning tree) is
 red on every link. The verdict is recomputed every second (and at once when the last
 unmeasured link gets its delay), so the shares may be up to a second older than the
-``tau_ms`` shown next to them; an unchanged delay vector is not judged again.
+``tau_ms`` shown next to them; ages that moved less than :data:`REJUDGE_S` are not
+judged again.
 
 Hostile input is ignored, never used: a diag that is not a map or has no string id
 (dropped by the bus), one whose id is not the robot of its key or not in the fleet, and
@@ -128,12 +132,23 @@ class _RobotDiag:
 
     rx_mono: float
     taus_s: dict[str, float]  # in-neighbour -> tau (s)
+    ages_s: dict[str, float]  # in-neighbour -> mean age at use over a second (s)
     driving: bool | None
     reason: str
     stops: int | None
     arming: dict[str, Any]
     jitter_p99_ms: float | None
     processing_p99_ms: float | None
+
+
+# A verdict is judged again only when some link's age at use has moved by this much
+# since: the mean age wanders by a fraction of a millisecond from second to second, and
+# the as-built verdict costs about 0.4 s of CPU for 4 robots.
+REJUDGE_S = 1e-3
+
+
+def _same_delays(a: Mapping[tuple[str, str], float], b: Mapping[tuple[str, str], float]) -> bool:
+    return a.keys() == b.keys() and all(abs(a[k] - b[k]) < REJUDGE_S for k in a)
 
 
 @dataclass
@@ -247,17 +262,19 @@ class FleetMonitor:
                 self._count("key_mismatch")
                 return
             taus: dict[str, float] = {}
+            ages: dict[str, float] = {}
             for j, nb in _get(diag, "neighbours").items():
                 if j not in self._in[robot] or not isinstance(nb, Mapping):
                     continue
-                raw = nb.get("tau_ms")
-                if raw is None:
-                    continue  # not measured yet
-                tau = _num(raw)
-                if tau is None or not 0.0 <= tau <= MAX_TAU_MS:
-                    self._count("bad_tau")
-                    continue
-                taus[j] = tau / 1e3
+                for key, into in (("tau_ms", taus), ("age_ms", ages)):
+                    raw = nb.get(key)
+                    if raw is None:
+                        continue  # not measured yet
+                    value = _num(raw)
+                    if value is None or not 0.0 <= value <= MAX_TAU_MS:
+                        self._count("bad_tau")
+                        continue
+                    into[j] = value / 1e3
             self._counts[robot] = self._counts.get(robot, 0) + 1
             safety, margin = _get(diag, "safety"), _get(diag, "margin")
             driving = safety.get("driving")
@@ -267,6 +284,7 @@ class FleetMonitor:
             self._diags[robot] = _RobotDiag(
                 rx_mono=now,
                 taus_s=taus,
+                ages_s=ages,
                 driving=driving if isinstance(driving, bool) else None,
                 reason=_text(safety.get("reason")),
                 stops=stops if isinstance(stops, int) and not isinstance(stops, bool) else None,
@@ -296,6 +314,18 @@ class FleetMonitor:
                     taus.update({(j, i): t for j, t in d.taus_s.items()})
         return taus, tuple(k for k in self.links if k not in taus)
 
+    def measured_ages(self) -> tuple[dict[tuple[str, str], float],
+                                     tuple[tuple[str, str], ...]]:
+        """The fresh mean age at use (s) of every measured link, and the links without
+        one: the verdict's input (:func:`fleet.analysis.margin.transport_delays`)."""
+        now = self._clock()
+        with self._lock:
+            ages: dict[tuple[str, str], float] = {}
+            for i, d in self._diags.items():
+                if now - d.rx_mono <= STALE_S:
+                    ages.update({(j, i): a for j, a in d.ages_s.items()})
+        return ages, tuple(k for k in self.links if k not in ages)
+
     def silent(self, min_diags: int = 1) -> list[str]:
         """The robots not heard from (fewer than ``min_diags`` diags yet, or none for
         :data:`STALE_S`)."""
@@ -309,7 +339,7 @@ class FleetMonitor:
         from fleet.analysis.margin import analyze_measured
 
         with self._compute_lock:
-            taus, missing = self.measured()
+            taus, missing = self.measured_ages()
             now = self._clock()
             if missing:
                 src, dst = missing[0]
@@ -321,12 +351,13 @@ class FleetMonitor:
             else:
                 with self._lock:
                     last = self._verdict
-                if last.stable is not None and last.for_tau_s == taus:
+                if last.stable is not None and _same_delays(last.for_tau_s, taus):
+                    # kept for the ages it judged, so that a slow drift is judged again
                     v = _Verdict(last.stable, last.delay_scale_margin, last.rightmost_real,
-                                 (), taus, now, last.reason)
+                                 (), last.for_tau_s, now, last.reason)
                 else:
                     try:
-                        d = analyze_measured(self.cfg, taus)["delays"]
+                        d = analyze_measured(self.cfg, taus, "age_at_use")["delays"]
                         s = _num(d.get("delay_scale_margin"))
                         stable = d.get("stable")
                         v = _Verdict(
@@ -352,7 +383,7 @@ class FleetMonitor:
             with self._lock:
                 waiting = bool(self._verdict.unmeasured) or self._verdict.computed_mono is None
             # every second, and at once when the last unmeasured link gets its delay
-            if now - last >= VERDICT_EVERY_S or (waiting and not self.measured()[1]):
+            if now - last >= VERDICT_EVERY_S or (waiting and not self.measured_ages()[1]):
                 last = now
                 try:
                     self.update_verdict()
@@ -365,7 +396,9 @@ class FleetMonitor:
         """Everything, JSON-able: ``robots``, ``links``, ``formation``, ``verdict``,
         ``silent``, ``drops`` (module doc for the shares)."""
         now = self._clock()
-        taus, missing = self.measured()
+        taus, _ = self.measured()
+        ages, missing = self.measured_ages()
+        half_period = 0.5 / self.cfg.fleet.rate_hz
         with self._lock:
             v = self._verdict
             diags = dict(self._diags)
@@ -395,6 +428,10 @@ class FleetMonitor:
                 "to": dst,
                 "configured_s": self.configured[(src, dst)],
                 "tau_ms": None if tau is None else round(tau * 1e3, 3),
+                "age_ms": None if (a := ages.get((src, dst))) is None else round(a * 1e3, 3),
+                # the transport delay the verdict judged: the age less the mean wait for
+                # the receiver's tick (fleet.analysis.margin)
+                "delay_ms": None if a is None else round(max(0.0, a - half_period) * 1e3, 3),
                 "share": share if tau is not None else None,
                 "uniform_share": uniform,
                 "colour_share": None if cshare is None or math.isinf(cshare) else cshare,
@@ -433,6 +470,8 @@ class FleetMonitor:
             formation["velocity_spread_mps"] = _r(float(velocity_spread(vel)[0]), 4)
         verdict = {
             "stable": v.stable,
+            "delay_input": "age_at_use",
+            "plant": "as_built",
             "delay_scale_margin": _r(s, 4),
             "share": share,
             "exact_tau_max": _r(etm, 5),

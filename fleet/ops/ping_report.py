@@ -47,8 +47,10 @@ def ping_report(
                     "--delay-estimate rtt or half_rtt"
                 )
         links.append(row)
-    measured = {(row["from"], row["to"]): float(row["tau_s"]) for row in links}
-    report = analyze_measured(cfg, measured)
+    # the verdict's input is the transport delay (the as-built model adds the wait for
+    # the tick and the rest); tau_s, the paper's effective delay, is shown beside it
+    measured = {(row["from"], row["to"]): float(row["one_way_ms"]) / 1e3 for row in links}
+    report = analyze_measured(cfg, measured, "one_way")
     paper_taus = [row["paper_tau_s"] for row in links]
     paper_tau_max = report["paper_tau_max"]
     delays = report["delays"]
@@ -62,6 +64,10 @@ def ping_report(
         if paper_tau_max is None
         else bool(max(paper_taus, default=0.0) < paper_tau_max),
         "exact_tau_max": report["exact_tau_max"],
+        "delay_input": report["delay_input"],
+        "link_delays": report["link_delays"],
+        "plant": report["plant"],
+        "ideal": report["ideal"],
         "stable": delays["stable"],
         "delay_scale_margin": delays["delay_scale_margin"],
         "rightmost_real": delays["rightmost_real"],

@@ -105,10 +105,15 @@ def render_analysis(r: dict[str, Any], out: Console, source: str) -> None:
                   "sampled loop with its lags does not.[/]")
     plant = r.get("plant", {})
     if plant.get("model") == "as_built":
-        kinds = {tuple(sorted(p.items())) for p in plant["robots"].values()}
-        desc = "; ".join(_plant_text(dict(k)) for k in sorted(kinds))
-        out.print(f"Plant (\\[plant]): {plant['rate_hz']:g} Hz ticks, {desc}; tick phases: "
+        out.print(f"Plant (\\[plant]): {plant_line(plant)}; tick phases: "
                   f"worst of {d.get('timing_draws', 0)} draws.")
+
+
+def plant_line(plant: dict[str, Any]) -> str:
+    """The report's ``plant`` map in a line: the rate and each kind of robot's loop."""
+    kinds = {tuple(sorted(p.items())) for p in plant["robots"].values()}
+    desc = "; ".join(_plant_text(dict(k)) for k in sorted(kinds))
+    return f"{plant['rate_hz']:g} Hz ticks, {desc}"
 
 
 def _verdicts(r: dict[str, Any]) -> list[tuple[bool, dict[str, Any]]]:
@@ -252,13 +257,21 @@ def render_ping(r: dict[str, Any], out: Console, source: str) -> None:
     exact = _num(r["exact_tau_max"], ".4f", " s")
     out.print(f"exact margin, every link with the same delay: {exact}")
     margin = r["delay_scale_margin"]
+    used = (f"the loop as built ({plant_line(r['plant'])}) on the one-way delays ({mode}; "
+            "the model adds the wait for the receiver's tick)" if "plant" in r
+            else "the measured delays")
     if r["stable"]:
         out.print(
-            f"[bold green]stable[/] with the measured delays: they may all grow x{margin:.2f} "
+            f"[bold green]stable[/] by {used}: they may all grow x{margin:.2f} "
             "before the fleet loses stability"
         )
     elif r["stable"] is False:
         shrink = "" if not margin else f"; they must shrink to x{margin:.2f}"
-        out.print(f"[bold red]NOT stable[/] with the measured delays{shrink} (exit 3)")
+        out.print(f"[bold red]NOT stable[/] by {used}{shrink} (exit 3)")
     else:
         out.print(r.get("reason", "no verdict"))
+    ideal = r.get("ideal") or {}
+    if ideal.get("delay_scale_margin") is not None:
+        out.print(f"  the paper's continuous model on the same delays: "
+                  f"{'stable' if ideal['stable'] else 'NOT stable'}, "
+                  f"x{ideal['delay_scale_margin']:.2f}")

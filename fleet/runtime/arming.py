@@ -7,8 +7,9 @@ each link's worst but one of the last :data:`HOLD_S` seconds' values (a single l
 State is a hiccup, not the link's delay: it made strict arming hold the paper's
 physical experiment, whose margin is x1.6-1.9 on its measured delays, in 1 run of 6).
 :class:`MarginWatch` collects those for the whole fleet from everyone's diag and runs
-the exact heterogeneous-delay verdict (:func:`fleet.analysis.margin.analyze_measured`) on them,
-so each agent knows whether the fleet as it runs now is inside the margin.
+the exact heterogeneous-delay verdict of the continuous model on them (not yet the
+as-built one the tools use: see :func:`_verdict_job`), so each agent knows whether the
+fleet as it runs now is inside the margin.
 
 ``[safety] arming``:
 
@@ -104,9 +105,13 @@ class MarginVerdict:
 
 
 def _verdict_job(cfg: FleetConfig, delays: dict[tuple[str, str], float]) -> tuple[bool, float]:
-    from fleet.analysis.margin import analyze_measured
+    from fleet.analysis.analyze import analyze
+    from fleet.analysis.margin import with_delays
 
-    d = analyze_measured(cfg, delays)["delays"]
+    # The continuous model on the effective delays (age at use plus the step time):
+    # each agent runs this every second, and the as-built verdict costs about 0.4 s
+    # of CPU; it moves to one verdict for the fleet with strict arming.
+    d = analyze(with_delays(cfg, delays), plant="ideal")["delays"]
     return bool(d["stable"]), float(d["delay_scale_margin"] or 0.0)
 
 

@@ -174,10 +174,12 @@ def test_fleet_demo_default_converges_and_measures_its_links(
         assert want - 0.5 <= link["latency_ms"] < want + 2.0, link
         # the age at use adds up to one control period (20 ms) and the estimate's age
         assert link["latency_ms"] <= link["age_ms"] < link["latency_ms"] + 25.0, link
-    # The verdict on the ages the controllers saw (delay + up to a period): still stable
-    # (the configured delays have a margin of x2.22).
+    # The verdict on the ages the controllers saw (each less half a period: the transport
+    # delay), on the loop as built: still stable, near the configured delays' x1.147
+    # (tests/ops/test_verdicts_agree.py holds the tools together)
     verdict = summary["measured_delays_verdict"]
-    assert verdict["stable"] is True and verdict["delay_scale_margin"] > 1.5, verdict
+    assert verdict["stable"] is True and verdict["delay_scale_margin"] > 1.0, verdict
+    assert (verdict["delay_input"], verdict["plant"]) == ("age_at_use", "as_built")
     for robot in summary["per_robot"].values():
         assert robot["exit_code"] == 0
         assert robot["state"] == "driving"

@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 from rich.console import Console
 
+from fleet.analysis.analyze import analyze
 from fleet.analysis.margin import analyze_measured
 from fleet.config import FleetConfig, load_config
 from fleet.net.bus import Bus, isolated_config
@@ -47,8 +48,11 @@ def _diag(rid: str, taus_ms: dict[str, float | None], *, driving: bool = True) -
         "seq": 1,
         "rate_hz": 50.0,
         "loop": {"jitter_ms": {"p50": 0.1, "p99": 0.8, "max": 1.5}},
+        # the mean age at use half a period (10 ms) over the delay: the transport delay
+        # the monitor judges is then the delay itself (fleet.analysis.margin)
         "neighbours": {
-            j: {"tau_ms": t, "age_ms": None, "age_max_ms": None, "latency_ms": {}}
+            j: {"tau_ms": t, "age_ms": t + 10.0 if isinstance(t, float | int) and t >= 0 else t,
+                "age_max_ms": None, "latency_ms": {}}
             for j, t in taus_ms.items()
         },
         "processing_ms": {"p50": 0.4, "p99": 1.2, "max": 3.0, "n": 100},
@@ -138,7 +142,8 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
     assert snap["silent"] == list(cfg.robot_ids)
     assert all(lk["colour"] == "unknown" and lk["tau_ms"] is None for lk in snap["links"])
 
-    # Every link at its configured delay (the example's verdict: x2.2219).
+    # Every link at its configured delay: the verdict is fleet analyze's, the loop as
+    # built (x1.147 over zeta in [1, 2]; the continuous model says x2.2219)
     taus = fleet4.taus(1.0)
     fleet4.until(lambda s: not s["unmeasured"] and not s["formation"]["missing"],
                  lambda: (fleet4.publish(taus), fleet4.publish_poses((1.0, 2.0))))
@@ -146,20 +151,25 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
     snap = mon.snapshot()
     json.dumps(snap, allow_nan=False)  # JSON-able, no NaN/inf
     v = snap["verdict"]
-    want = analyze_measured(cfg, {(d.source, d.target): d.delay for d in cfg.directed_links()})
-    assert v["stable"] is True
-    assert v["delay_scale_margin"] == pytest.approx(want["delays"]["delay_scale_margin"], rel=1e-3)
-    assert v["delay_scale_margin"] == pytest.approx(2.2219, rel=1e-3)
+    margin = analyze(cfg)["delays"]["delay_scale_margin"]
+    assert margin == pytest.approx(1.147, abs=0.01)
+    ages = {(d.source, d.target): d.delay + 0.01 for d in cfg.directed_links()}
+    assert analyze_measured(cfg, ages, "age_at_use")["delays"]["delay_scale_margin"] == \
+        pytest.approx(margin, rel=1e-9)
+    assert v["stable"] is True and (v["delay_input"], v["plant"]) == ("age_at_use", "as_built")
+    assert v["delay_scale_margin"] == pytest.approx(margin, rel=1e-3)
     assert v["exact_tau_max"] == pytest.approx(0.15779, rel=1e-3)
-    assert v["share"] == pytest.approx(1 / 2.2219, rel=1e-3)
-    assert v["colour"] == "green"
+    assert v["share"] == pytest.approx(1 / margin, rel=1e-3)
+    assert v["colour"] == "yellow"  # 1 / 1.147 = 0.87 of the margin
     assert len(snap["links"]) == len(cfg.directed_links())
     for lk in snap["links"]:
         assert lk["tau_ms"] == pytest.approx(lk["configured_s"] * 1e3)
+        assert lk["delay_ms"] == pytest.approx(lk["configured_s"] * 1e3)
+        assert lk["age_ms"] == pytest.approx(lk["configured_s"] * 1e3 + 10.0)
         assert lk["share"] == v["share"]
         assert lk["uniform_share"] == pytest.approx(lk["configured_s"] / 0.15779, rel=1e-3)
         assert lk["colour_share"] == max(lk["share"], lk["uniform_share"])
-        assert lk["colour"] == "green"  # at most 82 / 158 ms
+        assert lk["colour"] == "yellow"  # the fleet's share; at most 82 / 158 ms uniform
     for rid, r in snap["robots"].items():
         assert r["state"] == "driving"
         assert r["jitter_p99_ms"] == 0.8 and r["processing_p99_ms"] == 1.2
@@ -177,32 +187,31 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
     assert "r4 -> r1" in text.getvalue() and "stable" in text.getvalue()
     assert "stable" in one_line(snap)
 
-    # Every delay x1.5: still stable, by x2.2219 / 1.5; 82 ms x 1.5 = 123 ms is 0.78 of the
-    # uniform margin: that link turns yellow, while 63 ms x 1.5 stays green.
+    # Every delay x0.5: the margin doubles (the walk runs along the same ray), the share
+    # 0.44: every link green (82 ms x 0.5 is 0.26 of the uniform margin).
+    fleet4.until(lambda s: _tau(s, "r4", "r1") == pytest.approx(41.0),
+                 lambda: fleet4.publish(fleet4.taus(0.5)))
+    mon.update_verdict()
+    snap = mon.snapshot()
+    assert snap["verdict"]["stable"] is True
+    assert snap["verdict"]["delay_scale_margin"] == pytest.approx(margin / 0.5, rel=1e-3)
+    assert all(lk["colour"] == "green" for lk in snap["links"])
+
+    # x1.5: over the margin (1.147 / 1.5 = 0.76), the fleet's share 1.31: every link red.
     fleet4.until(lambda s: _tau(s, "r4", "r1") == pytest.approx(123.0),
                  lambda: fleet4.publish(fleet4.taus(1.5)))
     mon.update_verdict()
     snap = mon.snapshot()
-    assert snap["verdict"]["stable"] is True
-    assert snap["verdict"]["delay_scale_margin"] == pytest.approx(2.2219 / 1.5, rel=1e-3)
-    colours = {(lk["from"], lk["to"]): lk["colour"] for lk in snap["links"]}
-    assert colours[("r4", "r1")] == "yellow" and colours[("r2", "r3")] == "green"
-
-    # x3: over the margin (2.2219 / 3 = 0.74), the fleet's share 1.35: every link red.
-    fleet4.until(lambda s: _tau(s, "r4", "r1") == pytest.approx(246.0),
-                 lambda: fleet4.publish(fleet4.taus(3.0)))
-    mon.update_verdict()
-    snap = mon.snapshot()
     assert snap["verdict"]["stable"] is False
-    assert snap["verdict"]["share"] == pytest.approx(3 / 2.2219, rel=1e-3)
+    assert snap["verdict"]["share"] == pytest.approx(1.5 / margin, rel=1e-3)
     assert snap["verdict"]["colour"] == "red"
     assert all(lk["colour"] == "red" for lk in snap["links"])
     assert "NOT STABLE" in one_line(snap)
 
     # The thread judges on its own, about once a second (on new delays only).
     fleet4.until(
-        lambda s: s["verdict"]["delay_scale_margin"] == pytest.approx(2.2219 / 1.2, rel=1e-3),
-        lambda: fleet4.publish(fleet4.taus(1.2)),
+        lambda s: s["verdict"]["delay_scale_margin"] == pytest.approx(margin / 0.8, rel=1e-3),
+        lambda: fleet4.publish(fleet4.taus(0.8)),
     )
     assert mon.snapshot()["verdict"]["stable"] is True
 
@@ -305,13 +314,13 @@ def _within_bounds(snap: dict[str, Any]) -> bool:
 def test_monitor_once_on_the_running_physical_experiment(tmp_path: Path) -> None:
     """`fleet monitor --once --json` into `fleet demo`'s fleet (77, 63, 68, 82 ms): every
     link's effective delay is its netem delay + up to a control period of waiting +
-    the step time (measured: 9-47 ms over on an idle machine), and the verdict on them
-    is stable.
+    the step time (measured: 9-47 ms over on an idle machine), and the as-built verdict
+    on the mean ages is near the configured delays' one.
 
     tau is the largest age at use over a second: on a starved CPU (a load of 50 on two
     cores: 288 ms on the 77 ms link) one late step shows in it, truly. So the hook asks
     up to three times for a snapshot within configured + 60 ms; every snapshot must be
-    complete, at least the configured delays and stable.
+    complete, at least the configured delays, its verdict near the configured one.
     """
     cfg = load_config(PHYSICAL)
     runs: list[subprocess.CompletedProcess[str]] = []
@@ -328,14 +337,15 @@ def test_monitor_once_on_the_running_physical_experiment(tmp_path: Path) -> None
             ))
             print(f"monitor --once took {time.monotonic() - started:.1f} s")
             proc = runs[-1]
-            if proc.returncode != 0 or _within_bounds(json.loads(proc.stdout)):
+            if proc.returncode not in (0, 3) or _within_bounds(json.loads(proc.stdout)):
                 return
 
     run_dir = tmp_path / "run"
     run_demo(cfg, run_dir=run_dir, duration_s=10.0, console=Console(file=StringIO(), width=120),
              on_ready=on_ready)
+    configured = analyze(cfg)["delays"]["delay_scale_margin"]
     for proc in runs:
-        assert proc.returncode == 0, (proc.stderr, proc.stdout)
+        assert proc.returncode in (0, 3), (proc.stderr, proc.stdout)
         snap = json.loads(proc.stdout)
         assert set(snap["robots"]) == set(cfg.robot_ids)
         assert snap["silent"] == [] and snap["unmeasured"] == []
@@ -345,9 +355,14 @@ def test_monitor_once_on_the_running_physical_experiment(tmp_path: Path) -> None
             print(f"{lk['from']}->{lk['to']}: configured {want:.0f} ms, tau {lk['tau_ms']:.1f}"
                   f" ms, share {lk['share']}, uniform {lk['uniform_share']}, {lk['colour']}")
             assert lk["tau_ms"] >= want, lk
+            # the age less half a period: the wait for the tick is up to a period
+            assert want - 10.5 <= lk["delay_ms"] == pytest.approx(lk["age_ms"] - 10.0), lk
         v = snap["verdict"]
         print(f"verdict {v}")
-        assert v["stable"] is True and v["delay_scale_margin"] > 1.0
+        # the as-built verdict on those delays: near the configured delays' x1.147, so a
+        # loaded machine's extra milliseconds may tip it (exit 3), never far
+        assert (v["stable"] is True) == (proc.returncode == 0)
+        assert 0.85 * configured <= v["delay_scale_margin"] <= 1.1 * configured, v
         for r in snap["robots"].values():
             assert r["state"] in ("driving", "hold") and r["pos"] is not None
     assert _within_bounds(json.loads(runs[-1].stdout)), "three snapshots over configured + 60 ms"
