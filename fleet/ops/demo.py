@@ -23,12 +23,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from rich.console import Console, Group
@@ -52,6 +53,8 @@ from fleet.net.messages import State
 from fleet.ops.launch import STOP_TIMEOUT_S, LocalFleet
 
 __all__ = ["DemoObserver", "run_demo", "simulate_like"]
+
+log = logging.getLogger(__name__)
 
 _ALIVE_TIMEOUT_S = 60.0
 _REFRESH_S = 0.25
@@ -238,7 +241,11 @@ def run_demo(
     started_at = time.monotonic()
     bus: Bus | None = None
     ran_s = 0.0
+    # the configured delays judged while the fleet starts: said before the run begins
+    before = _ConfiguredVerdict(cfg, progress)
+    pre_verdict: dict[str, Any] | None = None
     try:
+        before.start()
         fleet.start()
         zconf = isolated_config(["tcp/127.0.0.1:0"], [fleet.endpoint(r) for r in cfg.robot_ids])
         bus = Bus(cfg.key_prefix, None, zconf).open()
@@ -248,6 +255,7 @@ def run_demo(
         _wait_alive(bus, fleet, cfg, progress)
         fleet.write_endpoints()
         progress(f"all {len(cfg.robots)} agents up; endpoints in {fleet.endpoints_path}")
+        pre_verdict = before.report()
         if on_ready is not None:
             on_ready(fleet)
         started_at = time.monotonic()
@@ -279,7 +287,59 @@ def run_demo(
         if bus is not None:
             bus.close()
         codes = fleet.stop()
-    return _finish(cfg, fleet, obs, codes, interrupted, ran_s, source, err, ended_wall_s)
+    return _finish(cfg, fleet, obs, codes, interrupted, ran_s, source, err, ended_wall_s,
+                   pre_verdict)
+
+
+# Up to this many robots the demo judges its configured delays on the loop as built
+# before the run (about 0.5 s of CPU for 4 robots, 2 s for 8, 20 s for 16: beyond, it
+# would compete with the agents for the CPU), above on the continuous model.
+ASBUILT_PRECHECK_MAX = 8
+
+
+class _ConfiguredVerdict:
+    """``fleet analyze``'s verdict on the configured delays, worked out in a thread while
+    the fleet starts, and said once it is up (:meth:`report`): a fleet outside its margin
+    is run as asked, but the user is told before it starts that it will not settle."""
+
+    def __init__(self, cfg: FleetConfig, progress: Callable[[str], None]) -> None:
+        self.cfg = cfg
+        self.progress = progress
+        self.plant: Literal["as_built", "ideal"] = (
+            "as_built" if len(cfg.robots) <= ASBUILT_PRECHECK_MAX else "ideal")
+        self.result: dict[str, Any] | None = None
+        self._thread = threading.Thread(target=self._run, name="demo-precheck", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        from fleet.analysis.analyze import analyze
+
+        try:
+            self.result = analyze(self.cfg, plant=self.plant)
+        except Exception as exc:  # the check must not stop the demo
+            log.warning("the configured delays' verdict failed: %s", exc)
+
+    def report(self, timeout_s: float = 30.0) -> dict[str, Any] | None:
+        """Say the verdict (waiting for it up to ``timeout_s``); None if there is none."""
+        self._thread.join(timeout_s)
+        r = self.result
+        if r is None or r["delays"].get("stable") is None:
+            return None
+        d = r["delays"]
+        model = "the loop as built" if self.plant == "as_built" else (
+            f"the continuous model (the as-built check is for at most "
+            f"{ASBUILT_PRECHECK_MAX} robots: see fleet analyze)")
+        margin = d.get("delay_scale_margin")
+        if d["stable"]:
+            self.progress(f"configured delays inside the margin of {model}: x{margin:.2f}")
+        else:
+            self.progress(
+                f"[yellow]the configured delays are outside the margin of {model}"
+                + ("" if not margin else f" (they must shrink to x{margin:.2f})")
+                + ": the fleet will not settle[/]")
+        return {"stable": d["stable"], "delay_scale_margin": margin, "plant": self.plant}
 
 
 class _NoLive:
@@ -338,6 +398,7 @@ def _finish(
     source: str,
     err: Console,
     ended_wall_s: float | None,
+    configured_verdict: dict[str, Any] | None,
 ) -> dict[str, Any]:
     from fleet.report.plotting import plot_demo
 
@@ -410,6 +471,8 @@ def _finish(
         "model_rms_m": model_rms,
         "model_diverged": model_diverged,
         # fleet analyze's verdict for the ages the controllers actually saw
+        # fleet analyze's verdict on the configured delays, said before the run
+        "configured_delays_verdict": configured_verdict,
         "measured_delays_verdict": measured_verdict,
         "links": links,
         "per_robot": robots,

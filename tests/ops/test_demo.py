@@ -180,6 +180,9 @@ def test_fleet_demo_default_converges_and_measures_its_links(
     verdict = summary["measured_delays_verdict"]
     assert verdict["stable"] is True and verdict["delay_scale_margin"] > 1.0, verdict
     assert (verdict["delay_input"], verdict["plant"]) == ("age_at_use", "as_built")
+    assert summary["configured_delays_verdict"] == {
+        "stable": True, "delay_scale_margin": pytest.approx(1.147, abs=0.01),
+        "plant": "as_built"}
     for robot in summary["per_robot"].values():
         assert robot["exit_code"] == 0
         assert robot["state"] == "driving"
@@ -247,6 +250,9 @@ def test_delays_above_the_margin_do_not_converge_and_stay_inside(tmp_path: Path)
     summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=20.0, console=_quiet())
     assert summary["converged"] is False
     assert summary["measured_delays_verdict"]["stable"] is False
+    # and it said so before the run, from the configured delays (the loop as built)
+    assert summary["configured_delays_verdict"]["stable"] is False
+    assert summary["configured_delays_verdict"]["plant"] == "as_built"
     traj = read_truth(tmp_path / "run" / "truth.jsonl", cfg.robot_ids)
     (x0, y0), (x1, y1) = cfg.room
     margin = cfg.safety.fence_margin
