@@ -74,15 +74,28 @@ def _roundtrip(sock: socket.socket, payload: bytes) -> float:
     return time.perf_counter() - t0
 
 
-def _added_delays_ms(proxied: socket.socket, direct: socket.socket, n: int) -> list[float]:
-    """Per-message RTT through the proxy minus the median direct RTT, interleaved."""
+class Added(list[float]):
+    """Per-message RTT through the proxy minus the median direct RTT (ms), and
+    :attr:`at_least`: the same minus the *fastest* direct RTT. A proxied message took
+    the direct path plus what the proxy added, and the direct path never takes less than
+    its fastest, so ``at_least`` never undercounts what the proxy added: "never early"
+    is checked on it. The median would let a message that met less scheduling noise than
+    the typical direct one (0.1-0.3 ms on a virtual machine) look early."""
+
+    at_least: list[float]
+
+
+def _added_delays_ms(proxied: socket.socket, direct: socket.socket, n: int) -> Added:
+    """The proxy's added delay per message, interleaved with direct ones (:class:`Added`)."""
     through, plain = [], []
     for i in range(n):
         payload = struct.pack("<I", i) * 4
         through.append(_roundtrip(proxied, payload))
         plain.append(_roundtrip(direct, payload))
-    base = statistics.median(plain)
-    return [(t - base) * MS for t in through]
+    base, floor = statistics.median(plain), min(plain)
+    out = Added((t - base) * MS for t in through)
+    out.at_least = [(t - floor) * MS for t in through]
+    return out
 
 
 def _netem_threads() -> list[str]:
@@ -135,7 +148,7 @@ def test_fixed_delay_within_1ms(echo_server: TcpServer) -> None:
         _added_delays_ms(proxied, direct, 3)  # warm-up: first-use costs
         added = _added_delays_ms(proxied, direct, 50)
         assert statistics.median(added) == pytest.approx(20.0, abs=1.0)
-        assert min(added) >= 19.9  # never early
+        assert min(added.at_least) >= 19.9  # never early
         stats = proxy.stats()
         assert stats.bytes_forward == stats.bytes_backward == 53 * 16
         assert stats.connections == stats.active == 1
@@ -166,7 +179,7 @@ def test_jitter_bounds_on_the_wire(echo_server: TcpServer) -> None:
     # One message in flight at a time, so ordering never clamps a draw: the added
     # delay is the jitter's own distribution, 2..8 ms (plus thread wake-up). One sample
     # of the 40 may carry a stall of the machine (one CI run: 12.4 ms), not the proxy's.
-    assert min(added) >= 1.9
+    assert min(added.at_least) >= 1.9
     assert sorted(added)[-2] <= 8.0 + 2.0
     assert max(added) <= 8.0 + 20.0
     assert statistics.pstdev(added) > 0.8
