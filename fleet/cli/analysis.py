@@ -18,6 +18,7 @@ from fleet.cli.common import (
     EXIT_OK,
     EXIT_UNSTABLE,
     add_config,
+    check_output,
     console,
     emit_json,
     load,
@@ -211,6 +212,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from fleet.report.render import render_sim
 
     cfg = load(args)
+    if args.plot:
+        # before the simulation, which may take minutes: a typo in the path fails now
+        check_output(args.plot, "--plot")
     if args.delay_scale != 1.0:
         cfg = cfg.scaled_delays(args.delay_scale)
     problem = SimProblem.from_config(cfg, self_delay=args.self_delay)

@@ -429,9 +429,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from importlib import resources
 
     from fleet.analysis.formation import ring_config
+    from fleet.cli.common import check_output
     from fleet.config import parse_config
     from fleet.ops.demo import run_demo
 
+    if args.out is not None:
+        # before the emulator, the agents and the run: a directory that cannot be made
+        # fails now, in one line, not as a traceback from deep in the launch
+        check_output(args.out, "--out", directory=True)
     if args.delay is not None and args.robots is None:
         raise ConfigError("--delay", "", "applies to --robots only; a --config file has its own")
     if args.robots is not None:

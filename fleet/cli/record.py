@@ -20,10 +20,12 @@ from fleet.cli.common import (
     EXIT_OK,
     EXIT_UNSTABLE,
     add_zenoh_flags,
+    check_output,
     console,
     load,
     non_negative,
     positive,
+    read_endpoints,
     stop_on_signals,
     zenoh_from_args,
 )
@@ -59,12 +61,24 @@ def add_parsers(sub: Any) -> None:
         "Laplacian and the measured delays as metadata. Chunks are closed every second, "
         "so a killed recorder loses at most the last second. Runs until Ctrl-C or "
         "SIGTERM (exit 0) or for --duration seconds; prints what it wrote and the "
-        "messages it dropped (exit 1 if the file cannot be written).",
+        "messages it dropped. The fleet.toml is optional: a recorder joins a fleet, and "
+        "with --endpoints (a demo's endpoints.json: the robots and their agents) and/or "
+        "--prefix it records without one, leaving out the metadata only the file has "
+        "(config, gains, Laplacian, offsets). The output is checked before anything "
+        "starts (exit 2 if it cannot be created; 1 if writing fails later, e.g. a full "
+        "disk).",
     )
-    rec.add_argument("--config", "-C", required=True, metavar="F", help="fleet.toml")
+    fleet_from = rec.add_mutually_exclusive_group()
+    fleet_from.add_argument("--config", "-C", metavar="F",
+                            help="fleet.toml: its prefix, [zenoh] section and metadata "
+                            "(optional with --endpoints or --prefix)")
+    fleet_from.add_argument("--prefix", metavar="PREFIX",
+                            help="without a fleet.toml: the fleet's key prefix ([fleet] "
+                            "prefix, or fleet/<name>); with --endpoints alone, every key "
+                            "the agents carry is recorded")
     rec.add_argument("keys", nargs="*", metavar="KEYEXPR",
                      help="Zenoh key expressions to record, under the fleet prefix "
-                     "(default: <prefix>/**)")
+                     "(default: <prefix>/**, or ** with --endpoints and no prefix)")
     rec.add_argument("-o", "--output", metavar="FILE",
                      help="the MCAP file (default: run-<date-time>.mcap); split files "
                      "are FILE_1.mcap, FILE_2.mcap, ...")
@@ -140,8 +154,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     from fleet.recording.recorder import Recorder
 
-    cfg = load(args)
-    zconf = zenoh_from_args(args, cfg)
+    cfg = load(args) if args.config else None
+    prefix, robots = _fleet_without_config(args) if cfg is None else (None, ())
     if args.output is None:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         args.output = f"run-{stamp}.mcap"
@@ -156,10 +170,16 @@ def cmd_record(args: argparse.Namespace) -> int:
     elif out.exists() and not args.overwrite:
         raise ConfigError("-o/--output", str(out), "exists; choose another name, or add "
                           "--overwrite or --keep-existing")
+    # before the Zenoh session: an unwritable path is a typo to fix now, not a recorder
+    # that joins the fleet and then fails
+    check_output(out, "-o/--output")
+    zconf = zenoh_from_args(args, cfg)
     recorder = Recorder(
         cfg,
         zconf,
         out,
+        prefix=prefix,
+        robots=robots,
         keys=args.keys,
         regex=args.regex,
         exclude=args.exclude_regex,
@@ -202,6 +222,28 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     return EXIT_OK
+
+
+def _fleet_without_config(args: argparse.Namespace) -> tuple[str | None, tuple[str, ...]]:
+    """The prefix (``--prefix``, else None: every key) and the robot ids (from
+    ``--endpoints``) of a recording without a fleet.toml; ConfigError if neither flag
+    says which fleet to join."""
+    if not args.prefix and not args.endpoints:
+        raise ConfigError(
+            "--config/-C", "", "missing; give the fleet.toml, or record without one with "
+            "--endpoints FILE (a demo's endpoints.json) or --prefix PREFIX (and the Zenoh flags)"
+        )
+    prefix: str | None = None
+    if args.prefix:
+        from fleet.config import FleetSection
+        from fleet.config.translate import validate
+
+        try:
+            prefix = validate(FleetSection, {"prefix": args.prefix}, "--prefix").key_prefix
+        except ConfigError as exc:
+            raise ConfigError("--prefix", "", exc.reason) from None
+    robots = tuple(read_endpoints(args.endpoints)) if args.endpoints else ()
+    return prefix, robots
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

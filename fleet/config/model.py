@@ -23,6 +23,10 @@ A section left out takes its defaults, so a file with only ``[[robots]]`` and
 its type, unit, default and range.
 
 Each model checks its own keys (types, ranges, ids usable in Zenoh key expressions);
+the numbers the analysis and the simulator compute with (gains, weights, delays,
+positions, rates, the noise) have physical ranges (the constants under "physical
+ranges" below), so that a value no robot could have is refused at load, naming its key
+and range, instead of overflowing in the analysis;
 :class:`FleetConfig` checks across sections (robot ids unique, links between known
 robots, no self links, no link given twice, a geofence left by the fence margin).
 Every model forbids unknown keys and is frozen. A validator's complaint is raised with
@@ -96,8 +100,44 @@ def _vector_check(n: int, shape: str) -> Callable[[Any], Any]:
     return check
 
 
-Vec2 = Annotated[tuple[Number, Number], BeforeValidator(_vector_check(2, "[x, y]"))]
-Vec3 = Annotated[tuple[Number, Number, Number], BeforeValidator(_vector_check(3, "[x, y, z]"))]
+# -- physical ranges -------------------------------------------------------------------
+# A value no robot could have is refused here, at load, with its key and range (exit
+# 2), rather than met deep inside the analysis or the simulator: k1 = 1e308 overflowed
+# the as-built model ("internal error: OverflowError"), a delay of 1e300 s hung the
+# analysis, 1e5 s asked the simulator for gigabytes. Each bound is far outside what a
+# robot of this kind (under 1.2 m/s, in a room) meets, and small enough that every
+# product the verdict and the simulator form stays finite and cheap.
+
+GAIN_MAX: Final = 1e3
+"""k1 (1/s²), k2 (1/s) and a link's weight: at most 1000. The gains a fleet uses are
+near 1 (the paper: 1 and 1.4); a gain of 1000 asks for 1000 m/s² per metre of
+formation error, beyond any drive, and the gain search (4x around the gains) stays
+finite."""
+DELAY_MAX_S: Final = 10.0
+"""A link's delay: at most 10 s. The paper's links are under 0.25 s, a neighbour's
+State is stale after ``neighbour_stale_s`` (0.5 s); a 10 s link is not one a fleet can
+keep a formation over, and the simulator's history for it stays small."""
+COORD_MAX_M: Final = 1e3
+"""Positions (formation offsets, starts, anchors, the room): within ±1000 m of the
+origin, the scale of a building; the UWB anchors cover tens of metres."""
+START_SPEED_MAX: Final = 10.0
+"""A simulated start velocity: within ±10 m/s per axis, above ``[safety] max_speed``'s
+1.2 m/s cap but below anything a wheeled robot reaches."""
+NOISE_MAX: Final = 100.0
+"""zeta, the noise's coupling gain (``noise_floor``, ``noise_bound``): at most 100
+times the nominal gain (the paper's noise: at most 2)."""
+RATE_MIN_HZ: Final = 1.0
+"""``[fleet] rate_hz`` and ``[survey] rate_hz``: at least 1 Hz. Below it a neighbour's
+State is stale (``neighbour_stale_s``, 0.5 s) between any two steps, and a rate of
+1e-300 Hz overflowed the analysis and the sampled simulation (a period of 1e300 s)."""
+
+Gain = Annotated[Number, Field(gt=0, le=GAIN_MAX)]
+Coord = Annotated[Number, Field(ge=-COORD_MAX_M, le=COORD_MAX_M)]
+Speed = Annotated[Number, Field(ge=-START_SPEED_MAX, le=START_SPEED_MAX)]
+Point2 = Annotated[tuple[Coord, Coord], BeforeValidator(_vector_check(2, "[x, y]"))]
+"""An [x, y] position (m), each coordinate within ±:data:`COORD_MAX_M`."""
+Point3 = Annotated[tuple[Coord, Coord, Coord], BeforeValidator(_vector_check(3, "[x, y, z]"))]
+Velocity2 = Annotated[tuple[Speed, Speed], BeforeValidator(_vector_check(2, "[x, y]"))]
 
 _MODEL_CONFIG = ConfigDict(extra="forbid", frozen=True)
 
@@ -150,15 +190,19 @@ def _check_device(value: str) -> str:
 
 
 class FleetSection(BaseModel):
-    """``[fleet]``: the fleet's name, key-expression prefix, rate and noise range."""
+    """``[fleet]``: the fleet's name, key-expression prefix, rate and noise range.
+
+    ``rate_hz`` is in [1, 1000] Hz; ``noise_floor`` and ``noise_bound`` (zeta's range)
+    in (0, 100] (see :data:`RATE_MIN_HZ`, :data:`NOISE_MAX`).
+    """
 
     model_config = _MODEL_CONFIG
 
     name: str = "lab"
     prefix: str | None = None
-    rate_hz: Annotated[Positive, Field(le=1000)] = 50.0
-    noise_bound: Positive = 2.0
-    noise_floor: Positive = 1.0
+    rate_hz: Annotated[Number, Field(ge=RATE_MIN_HZ, le=1000)] = 50.0
+    noise_bound: Annotated[Positive, Field(le=NOISE_MAX)] = 2.0
+    noise_floor: Annotated[Positive, Field(le=NOISE_MAX)] = 1.0
     self_delay: Literal["matched", "none"] = "matched"
 
     @field_validator("name")
@@ -188,12 +232,22 @@ class FleetSection(BaseModel):
 
 
 class Gains(BaseModel):
-    """``[gains]``: the consensus law's position gain k1 and velocity gain k2."""
+    """``[gains]``: the consensus law's position gain k1 (1/s²) and velocity gain k2
+    (1/s), each in (0, 1000] (:data:`GAIN_MAX`)."""
 
     model_config = _MODEL_CONFIG
 
-    k1: Positive = 1.0
-    k2: Positive = 1.4
+    k1: Gain = 1.0
+    k2: Gain = 1.4
+
+
+class _SearchGains(BaseModel):
+    """Gains as :meth:`FleetConfig.with_gains` takes them: finite and positive only."""
+
+    model_config = _MODEL_CONFIG
+
+    k1: Positive
+    k2: Positive
 
 
 class PlantSection(BaseModel):
@@ -231,14 +285,15 @@ class PlantOverride(BaseModel):
 
 
 class Robot(BaseModel):
-    """One ``[[robots]]`` table."""
+    """One ``[[robots]]`` table: ``offset`` and ``start`` (m) each coordinate within
+    ±1000 (:data:`COORD_MAX_M`), ``start_vel`` (m/s) within ±10 (:data:`START_SPEED_MAX`)."""
 
     model_config = _MODEL_CONFIG
 
     id: str
-    offset: Vec2 = (0.0, 0.0)
-    start: Vec2 = (0.0, 0.0)
-    start_vel: Vec2 = (0.0, 0.0)
+    offset: Point2 = (0.0, 0.0)
+    start: Point2 = (0.0, 0.0)
+    start_vel: Velocity2 = (0.0, 0.0)
     motor: str = SIM_DEVICE
     uwb: str = SIM_DEVICE
     plant: PlantOverride | None = None
@@ -255,26 +310,30 @@ class Robot(BaseModel):
 
 
 class Link(BaseModel):
-    """One ``[[links]]`` table: robot ``to`` uses robot ``from``'s state with this weight."""
+    """One ``[[links]]`` table: robot ``to`` uses robot ``from``'s state with this weight.
+
+    ``weight`` is in (0, 1000] (:data:`GAIN_MAX`: it multiplies the gains), ``delay`` in
+    [0, 10] s (:data:`DELAY_MAX_S`).
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
     from_: str = Field(alias="from")
     to: str
-    weight: Positive = 1.0
-    delay: NonNegative = 0.0
+    weight: Gain = 1.0
+    delay: Annotated[NonNegative, Field(le=DELAY_MAX_S)] = 0.0
     both_ways: Annotated[bool, Strict()] = False
 
 
 class Anchor(BaseModel):
-    """One UWB anchor: its id, surveyed position (m) and, optionally, its 16-bit UWB
-    address (how a tag names it in its ranges; without it ranges are matched to
-    anchors by the position the tag reports)."""
+    """One UWB anchor: its id, surveyed position (m, each coordinate within ±1000) and,
+    optionally, its 16-bit UWB address (how a tag names it in its ranges; without it
+    ranges are matched to anchors by the position the tag reports)."""
 
     model_config = _MODEL_CONFIG
 
     id: str
-    pos: Vec3
+    pos: Point3
     address: Annotated[int, Strict(), Field(ge=0, le=0xFFFF)] | None = None
 
     @field_validator("id")
@@ -494,10 +553,11 @@ class ZenohSection(BaseModel):
 class SafetySection(BaseModel):
     """``[safety]``: the agent's limits and its stop conditions (all on by default).
 
-    ``room`` is the geofence ``[[x_min, y_min], [x_max, y_max]]`` (m); left out, it is the
-    anchors' footprint. A robot's centre is kept ``fence_margin`` inside it and centres
-    ``min_separation`` apart: the velocity towards a wall or another robot is capped so the
-    robot can still brake to zero at ``max_accel`` before reaching the limit.
+    ``room`` is the geofence ``[[x_min, y_min], [x_max, y_max]]`` (m, each coordinate
+    within ±1000); left out, it is the anchors' footprint. A robot's centre is kept
+    ``fence_margin`` inside it and centres ``min_separation`` apart: the velocity towards
+    a wall or another robot is capped so the robot can still brake to zero at
+    ``max_accel`` before reaching the limit.
     ``start_together``: a robot first moves only once every robot of the fleet reports
     itself ready, so that no robot builds up a velocity the held ones do not balance
     (which would leave the whole formation drifting).
@@ -516,7 +576,7 @@ class SafetySection(BaseModel):
     motor_stale_s: Positive = 0.5
     min_separation: NonNegative = 0.3
     fence_margin: NonNegative = 0.25
-    room: tuple[Vec2, Vec2] | None = None
+    room: tuple[Point2, Point2] | None = None
     start_together: Annotated[bool, Strict()] = True
     # off by default: each agent computes the whole fleet's verdict, ~0.06 s of CPU per
     # verdict for 4 robots, 0.25 s for 8, 0.9 s for 16 (it grows as n^3)
@@ -524,7 +584,7 @@ class SafetySection(BaseModel):
 
     @field_validator("room")
     @classmethod
-    def _room_ok(cls, value: tuple[Vec2, Vec2] | None) -> tuple[Vec2, Vec2] | None:
+    def _room_ok(cls, value: tuple[Point2, Point2] | None) -> tuple[Point2, Point2] | None:
         if value is not None:
             (x0, y0), (x1, y1) = value
             if not (x0 < x1 and y0 < y1):
@@ -549,7 +609,7 @@ class SurveySection(BaseModel):
 
     delay_estimate: Literal["rtt", "half_rtt", "clock"] = "half_rtt"
     samples: Annotated[int, Strict(), Field(ge=1, le=1000)] = 20
-    rate_hz: Annotated[Number, Field(gt=0, le=200)] = 25.0
+    rate_hz: Annotated[Number, Field(ge=RATE_MIN_HZ, le=200)] = 25.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -692,9 +752,14 @@ class FleetConfig(BaseModel):
         return tuple(out)
 
     def with_gains(self, k1: float, k2: float) -> FleetConfig:
-        """This config with other gains; bad gains raise :class:`ConfigError`."""
-        gains = validate(Gains, {"k1": float(k1), "k2": float(k2)}, "with_gains", ("gains",))
-        return self.model_copy(update={"gains": gains})
+        """This config with other gains; gains that are not finite and positive raise
+        :class:`ConfigError`. Gains above a file's :data:`GAIN_MAX` are let through:
+        the gain search (:mod:`fleet.analysis.gain_design`) steps up to 4x around the
+        configured gains, and a step past the ceiling is a candidate it judges, not a
+        file a user wrote."""
+        data = {"k1": float(k1), "k2": float(k2)}
+        validate(_SearchGains, data, "with_gains", ("gains",))
+        return self.model_copy(update={"gains": Gains.model_construct(None, **data)})
 
     def scaled_delays(self, s: float) -> FleetConfig:
         """This config with every link delay multiplied by ``s`` (finite, >= 0)."""

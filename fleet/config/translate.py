@@ -15,7 +15,9 @@ import typing
 from collections.abc import Mapping
 from typing import Annotated, Any
 
+import annotated_types
 from pydantic import BaseModel, ValidationError
+from pydantic.fields import FieldInfo
 from pydantic_core import PydanticCustomError
 
 from fleet.errors import ConfigError
@@ -60,11 +62,39 @@ def _convert(
     return ConfigError(source, _dotted(prefix + loc), reason)
 
 
-_HINTS = {
-    "weight": "to drop a link, delete its [[links]] table",
-    "delay": "delays are in seconds",
-    "k1": "gains must be positive",
-    "k2": "gains must be positive",
+# Why a bound is there, by key and by the side that was crossed ("low", "high"): the
+# message then says what to do, not only what is allowed.
+_METRES = "positions are in metres (1500 mm is 1.5)"
+_GAINS_HIGH = "no robot accelerates that hard; the paper's gains are near 1"
+_ZETA_HIGH = "zeta is the noise's gain on the coupling; the paper's is at most 2"
+_HINTS: dict[tuple[str, str], str] = {
+    ("weight", "low"): "to drop a link, delete its [[links]] table",
+    ("weight", "high"): "weights multiply the gains; scale them down together",
+    ("delay", "low"): "delays are in seconds",
+    ("delay", "high"): "delays are in seconds (50 ms is 0.05)",
+    ("k1", "low"): "gains must be positive",
+    ("k2", "low"): "gains must be positive",
+    ("k1", "high"): _GAINS_HIGH,
+    ("k2", "high"): _GAINS_HIGH,
+    ("rate_hz", "low"): "rates are in Hz, per second",
+    ("noise_bound", "high"): _ZETA_HIGH,
+    ("noise_floor", "high"): _ZETA_HIGH,
+    ("start_vel", "low"): "velocities are in m/s; a robot's are capped at [safety] max_speed",
+    ("start_vel", "high"): "velocities are in m/s; a robot's are capped at [safety] max_speed",
+    **{(key, side): _METRES for key in ("offset", "start", "pos", "room")
+       for side in ("low", "high")},
+}
+# The unit a range is in, for the keys whose name does not end in it (_s, _hz)
+_UNITS = {
+    "k1": "1/s²", "k2": "1/s", "delay": "s", "offset": "m", "start": "m", "pos": "m",
+    "room": "m", "start_vel": "m/s", "max_speed": "m/s", "max_accel": "m/s²",
+    "min_separation": "m", "fence_margin": "m",
+}
+_BOUND_KINDS = {
+    "greater_than": ("greater than", "low"),
+    "greater_than_equal": ("at least", "low"),
+    "less_than": ("less than", "high"),
+    "less_than_equal": ("at most", "high"),
 }
 
 
@@ -77,7 +107,6 @@ def _describe(
     model: type[BaseModel],
 ) -> str:
     last = loc[-1] if loc else ""
-    hint = _HINTS.get(last, "") if isinstance(last, str) else ""
     got = f"got {kind_of(value)} {show(value)}"
     if kind == "extra_forbidden":
         parent = _model_at(model, loc[:-1])
@@ -97,17 +126,18 @@ def _describe(
         return f"expected a number, {got}"
     if kind == "finite_number":
         return f"must be a finite number, got {show(value)}"
-    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
-        op = {
-            "greater_than": "greater than",
-            "greater_than_equal": "at least",
-            "less_than": "less than",
-            "less_than_equal": "at most",
-        }[kind]
+    if kind in _BOUND_KINDS:
+        op, side = _BOUND_KINDS[kind]
         limit = next(iter(ctx.values()), "?")
-        if isinstance(limit, float) and limit.is_integer():
-            limit = int(limit)
-        reason = f"must be {op} {limit}, got {show(value)}"
+        reason = f"must be {op} {_number(limit)}, got {show(value)}"
+        # the key, or the [x, y] array a coordinate belongs to
+        name = next((p for p in reversed(loc) if isinstance(p, str)), "")
+        interval = _interval(_bounds_at(model, loc))
+        if interval:
+            unit = _UNITS.get(name) or ("s" if name.endswith("_s") else
+                                        "Hz" if name.endswith("_hz") else "")
+            reason += f" (allowed: {interval}{' ' + unit if unit else ''})"
+        hint = _HINTS.get((name, side), "")
         return f"{reason}; {hint}" if hint else reason
     if kind == "string_type":
         return f"expected a string, {got}"
@@ -121,6 +151,81 @@ def _describe(
         return f"expected a table, {got}"
     first_line = msg.splitlines()[0] if msg else kind
     return f"{first_line}, {got}"
+
+
+def _number(value: Any) -> Any:
+    """A limit as a message writes it: ``1000``, not ``1000.0``."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        return int(value)
+    return value
+
+
+def _interval(bounds: dict[str, float]) -> str:
+    """``(0, 1000]`` from both bounds of a range; "" unless it has both."""
+    low = next((k for k in ("gt", "ge") if k in bounds), None)
+    high = next((k for k in ("lt", "le") if k in bounds), None)
+    if low is None or high is None:
+        return ""
+    return (
+        f"{'(' if low == 'gt' else '['}{_number(bounds[low])}, "
+        f"{_number(bounds[high])}{')' if high == 'lt' else ']'}"
+    )
+
+
+def _bounds_at(root: type[BaseModel], loc: tuple[str | int, ...]) -> dict[str, float]:
+    """The bounds (``gt``, ``ge``, ``lt``, ``le``) of the number at ``loc`` under
+    ``root``: a model's field, or an entry of a fixed-length array (``start[1]``)."""
+    cls: type[BaseModel] | None = root
+    annotation: Any = None
+    metadata: list[Any] = []
+    for part in loc:
+        if isinstance(part, str):
+            if cls is None:
+                return {}
+            fields = {(f.alias or name): f for name, f in cls.model_fields.items()}
+            field = fields.get(part)
+            if field is None:
+                return {}
+            annotation, metadata = field.annotation, list(field.metadata)
+        else:
+            inner, _ = _unwrap(annotation)
+            args = typing.get_args(inner) if typing.get_origin(inner) is tuple else ()
+            if not args:
+                return {}
+            item = args[0] if len(args) == 2 and args[1] is Ellipsis else (
+                args[part] if 0 <= part < len(args) else None)
+            if item is None:
+                return {}
+            annotation, metadata = item, []
+        inner, _ = _unwrap(annotation)
+        cls = inner if isinstance(inner, type) and issubclass(inner, BaseModel) else None
+    _, more = _unwrap(annotation)
+    found: dict[str, float] = {}
+    for m in [*metadata, *more]:
+        for part in m.metadata if isinstance(m, FieldInfo) else [m]:
+            for kind in (annotated_types.Gt, annotated_types.Ge, annotated_types.Lt,
+                         annotated_types.Le):
+                if isinstance(part, kind):
+                    name = kind.__name__.lower()
+                    found[name] = getattr(part, name)
+    return found
+
+
+def _unwrap(annotation: Any) -> tuple[Any, list[Any]]:
+    """``annotation`` without ``Annotated`` and ``| None``, and the metadata met."""
+    meta: list[Any] = []
+    while True:
+        origin = typing.get_origin(annotation)
+        if origin is Annotated:
+            annotation, *more = typing.get_args(annotation)
+            meta += more
+        elif origin is types.UnionType or origin is typing.Union:
+            args = [a for a in typing.get_args(annotation) if a is not type(None)]
+            if len(args) != 1:
+                return annotation, meta
+            annotation = args[0]
+        else:
+            return annotation, meta
 
 
 def _model_at(root: type[BaseModel], loc: tuple[str | int, ...]) -> type[BaseModel] | None:

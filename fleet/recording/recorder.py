@@ -11,6 +11,13 @@ time)`` to a list under a lock (about 2 us); a writer thread takes the list ever
 message that finds it full is dropped and counted, never blocks Zenoh, and the drops
 are reported at the end (:attr:`Recorder.stats`) and in the ``recorder`` metadata.
 
+Without a fleet.toml (``cfg`` None: a recorder joins a fleet, it does not need its
+file) the prefix is given, or unknown: then every key the session hears is recorded
+(``**``), and a key is a robot's State, pose or diag when it ends in ``<id>/state``
+(``pose``, ``diag``) for a robot of ``robots`` (the endpoints.json's). The ``fleet``
+metadata then holds only the prefix and robots known; ``gains`` and ``laplacian`` need
+the file and are left out.
+
 Files. ``max_bytes`` / ``max_duration_s`` split the recording, as ``ros2 bag record``'s
 ``--max-bag-size`` / ``--max-bag-duration`` do: ``run.mcap``, ``run_1.mcap``,
 ``run_2.mcap``...; each file has its own schemas, channels and metadata. Chunks are
@@ -58,7 +65,9 @@ from fleet.recording.mcap_sink import (
     split_path,
 )
 
-__all__ = ["Recorder", "RecorderStats", "fleet_metadata", "free_split", "split_path"]
+__all__ = [
+    "Recorder", "RecorderStats", "fleet_metadata", "free_split", "partial_metadata", "split_path",
+]
 
 log = logging.getLogger(__name__)
 
@@ -166,17 +175,32 @@ class _KeyInfo:
     robot: str = ""
 
 
+def partial_metadata(prefix: str | None, robots: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """The ``fleet`` metadata of a recording without a fleet.toml: what is known of it."""
+    fleet: dict[str, Any] = {}
+    if prefix is not None:
+        fleet["prefix"] = prefix
+    if robots:
+        fleet["robots"] = list(robots)
+    return {"fleet": fleet} if fleet else {}
+
+
 class Recorder:
     """Record the fleet of ``cfg`` heard on Zenoh session config ``zconf`` into
     ``output`` until :meth:`stop`. See the module doc; :meth:`start` raises
-    :class:`~fleet.recording.mcap_sink.RecordError` when the file cannot be written."""
+    :class:`~fleet.recording.mcap_sink.RecordError` when the file cannot be written.
+
+    ``cfg`` None records without a fleet.toml: ``prefix`` (None: every key heard) and
+    ``robots`` (the ids whose keys are States, poses and diags) stand in for it."""
 
     def __init__(
         self,
-        cfg: FleetConfig,
+        cfg: FleetConfig | None,
         zconf: zenoh.Config,
         output: str | Path,
         *,
+        prefix: str | None = None,
+        robots: Sequence[str] = (),
         keys: Sequence[str] = (),
         regex: str | None = None,
         exclude: str | None = None,
@@ -187,12 +211,18 @@ class Recorder:
         clock: Callable[[], int] | None = None,
     ) -> None:
         self.cfg = cfg
-        self.prefix = cfg.key_prefix
+        if cfg is not None and prefix is not None and prefix != cfg.key_prefix:
+            raise FleetError(f"prefix {prefix!r} is not the fleet's ({cfg.key_prefix!r})")
+        self.prefix: str | None = cfg.key_prefix if cfg is not None else prefix
+        self.robots = tuple(cfg.robot_ids) if cfg is not None else tuple(robots)
         self.zconf = zconf
         self.output = Path(output)
-        self.keys = tuple(keys) or (f"{self.prefix}/**",)
+        self.keys = tuple(keys) or ((f"{self.prefix}/**",) if self.prefix is not None
+                                    else ("**",))
         for k in self.keys:
-            if not (k == self.prefix or k.startswith(self.prefix + "/")):
+            if self.prefix is not None and not (
+                k == self.prefix or k.startswith(self.prefix + "/")
+            ):
                 raise FleetError(
                     f"key {k!r} is not under the fleet prefix {self.prefix!r}; give "
                     f"{self.prefix}/<id>/state or a pattern like {self.prefix}/*/diag"
@@ -229,7 +259,8 @@ class Recorder:
         self._last_state_ns: dict[str, int] = {}
         self._next_poses = 0.0
         self._delays = _Delays()
-        self._meta = fleet_metadata(cfg)
+        self._meta = (fleet_metadata(cfg) if cfg is not None
+                      else partial_metadata(self.prefix, self.robots))
 
     # -- lifecycle ---------------------------------------------------------------------
 
@@ -245,7 +276,7 @@ class Recorder:
             self._declared.append(self._session.declare_subscriber(
                 k, zenoh.handlers.Callback(self._on_sample, indirect=False)))
         self._declared.append(self._session.liveliness().declare_subscriber(
-            f"{self.prefix}/*/alive",
+            f"{self.prefix}/*/alive" if self.prefix is not None else "**/alive",
             zenoh.handlers.Callback(self._on_alive, indirect=False),
             history=True,
         ))
@@ -291,8 +322,17 @@ class Recorder:
                 return
             self._pending.append(item)
 
+    def _robot_of(self, key: str) -> tuple[str, str] | None:
+        """``(robot, suffix)`` of a robot's key: under the prefix, or, without one, any
+        key ending in ``<id>/<suffix>`` for a robot of :attr:`robots`."""
+        if self.prefix is not None:
+            return robot_of_key(self.prefix, key)
+        parts = key.rsplit("/", 2)
+        found = robot_of_key(parts[0], key) if len(parts) == 3 else None
+        return found if found is not None and found[0] in self.robots else None
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        found = robot_of_key(self.prefix, str(sample.key_expr))
+        found = self._robot_of(str(sample.key_expr))
         if found is None:
             return
         with self._lock:
@@ -366,7 +406,7 @@ class Recorder:
         )
         info = _KeyInfo(keep)
         if keep:
-            found = robot_of_key(self.prefix, key)
+            found = self._robot_of(key)
             if found is not None:
                 info.robot, info.kind = found
             self._register(key, info)

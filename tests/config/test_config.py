@@ -280,7 +280,7 @@ REJECTIONS = [
         ["noise_floor (2.5)", "noise_bound (1.5)"],
     ),
     ("[fleet]\nnoise_floor = 0\n" + MINIMAL, "fleet.noise_floor", ["greater than 0"]),
-    ("[fleet]\nrate_hz = 0\n" + MINIMAL, "fleet.rate_hz", ["greater than 0"]),
+    ("[fleet]\nrate_hz = 0\n" + MINIMAL, "fleet.rate_hz", ["at least 1", "[1, 1000] Hz"]),
     ("[fleet]\nrate_hz = 5000\n" + MINIMAL, "fleet.rate_hz", ["at most 1000, got 5000"]),
     ("[fleet]\nrate_hz = nan\n" + MINIMAL, "fleet.rate_hz", ["finite number"]),
     ("[fleet]\nself_delay = 'fresh'\n" + MINIMAL, "fleet.self_delay", ["'matched' or 'none'"]),

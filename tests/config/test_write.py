@@ -56,7 +56,8 @@ AWKWARD_STRINGS = [
     "ümlaut ✓",
     "a\tb\x7f",
 ]
-AWKWARD_FLOATS = [0.0, -0.0, 0.1, 1e-300, 5e-324, 1e20, 123456.789, -2.5, 1 / 3]
+# within the positions' range (±1000 m), with long and tiny reprs
+AWKWARD_FLOATS = [0.0, -0.0, 0.1, 1e-300, 5e-324, 999.9999999999999, -123.456789, -2.5, 1 / 3]
 
 
 def random_config(rng: random.Random) -> FleetConfig:
@@ -98,7 +99,7 @@ def random_config(rng: random.Random) -> FleetConfig:
         fleet=FleetSection(
             name=rng.choice(["lab", "yard-2", "f_1"]),
             prefix=rng.choice([None, "site/a", "Fleet_X/b-2/c"]),
-            rate_hz=rng.choice([50.0, 100.0, 1000.0, rng.uniform(0.1, 999)]),
+            rate_hz=rng.choice([50.0, 100.0, 1000.0, rng.uniform(1.0, 999)]),
             noise_bound=bound,
             noise_floor=rng.uniform(0.01, bound),
             self_delay=rng.choice(["matched", "none"]),
@@ -164,7 +165,6 @@ def test_the_examples_are_there() -> None:
 # Every character but surrogates, which no TOML text can hold.
 TEXT = st.text(st.characters(exclude_categories=("Cs",)), min_size=1, max_size=12)
 IDS = st.from_regex(r"[a-z0-9_-]{1,32}", fullmatch=True)
-FINITE = st.floats(allow_nan=False, allow_infinity=False)
 POSITIVE = st.floats(min_value=0.0, exclude_min=True, allow_infinity=False)
 NON_NEGATIVE = st.floats(min_value=0.0, allow_infinity=False)
 PATH_TEXT = st.text(
@@ -176,17 +176,26 @@ def bounded(high: float) -> st.SearchStrategy[float]:
     return st.floats(min_value=0.0, max_value=high, exclude_min=True)
 
 
-def vec(n: int) -> st.SearchStrategy[tuple[float, ...]]:
-    return st.tuples(*[FINITE] * n)
+def between(low: float, high: float) -> st.SearchStrategy[float]:
+    return st.floats(min_value=low, max_value=high)
+
+
+# the models' physical ranges (fleet.config.model: GAIN_MAX, COORD_MAX_M, ...)
+COORD = between(-1000.0, 1000.0)
+GAIN = bounded(1000.0)
+
+
+def vec(n: int, coord: st.SearchStrategy[float] = COORD) -> st.SearchStrategy[tuple[float, ...]]:
+    return st.tuples(*[coord] * n)
 
 
 @st.composite
 def fleet_sections(draw: st.DrawFn) -> dict[str, Any]:
-    floor, bound = sorted((draw(POSITIVE), draw(POSITIVE)))
+    floor, bound = sorted((draw(bounded(100.0)), draw(bounded(100.0))))
     return {
         "name": draw(IDS),
         "prefix": draw(st.none() | st.sampled_from(["site/a", "Fleet_X/b-2/c", "p"])),
-        "rate_hz": draw(bounded(1000)),
+        "rate_hz": draw(between(1.0, 1000.0)),
         "noise_bound": bound,
         "noise_floor": floor,
         "self_delay": draw(st.sampled_from(["matched", "none"])),
@@ -208,8 +217,8 @@ def links_between(draw: st.DrawFn, ids: list[str]) -> list[dict[str, Any]]:
             {
                 "from": a,
                 "to": b,
-                "weight": draw(POSITIVE),
-                "delay": draw(NON_NEGATIVE),
+                "weight": draw(GAIN),
+                "delay": draw(between(0.0, 10.0)),
                 "both_ways": both,
             }
         )
@@ -273,7 +282,7 @@ def configs(draw: st.DrawFn) -> FleetConfig:
             "id": rid,
             "offset": draw(vec(2)),
             "start": draw(vec(2)),
-            "start_vel": draw(vec(2)),
+            "start_vel": draw(vec(2, between(-10.0, 10.0))),
             "motor": draw(TEXT.filter(str.strip)),
             "uwb": draw(st.just("sim") | TEXT.filter(str.strip)),
         }
@@ -293,7 +302,7 @@ def configs(draw: st.DrawFn) -> FleetConfig:
         anchors.append(anchor)
     data = {
         "fleet": draw(fleet_sections()),
-        "gains": {"k1": draw(POSITIVE), "k2": draw(POSITIVE)},
+        "gains": {"k1": draw(GAIN), "k2": draw(GAIN)},
         "robots": robots,
         "links": draw(links_between(ids)),
         "uwb": {"anchors": anchors},
@@ -302,7 +311,7 @@ def configs(draw: st.DrawFn) -> FleetConfig:
         "survey": {
             "delay_estimate": draw(st.sampled_from(["rtt", "half_rtt", "clock"])),
             "samples": draw(st.integers(1, 1000)),
-            "rate_hz": draw(bounded(200)),
+            "rate_hz": draw(between(1.0, 200.0)),
         },
     }
     try:

@@ -352,8 +352,10 @@ def test_fleet_ping_cli_table_json_and_a_missing_agent(
         three.write_text(THREE_TOML)
         code = main(["ping", "--config", str(three), "--endpoints", endpoints, "-n", "3",
                      "--timeout", "2"])
-        err = capsys.readouterr().err
+        # (the file's robots have no starts: the config warns that they share one)
+        err = "\n".join(ln for ln in capsys.readouterr().err.strip().splitlines()
+                        if ": warning: " not in ln)
         assert code == 1
-        assert "r3 did not answer within 2 s" in err and len(err.strip().splitlines()) == 1
+        assert "r3 did not answer within 2 s" in err and len(err.splitlines()) == 1
     code = main(["ping", "--config", str(cfg_path), "--size", "100000"])
     assert code == 2 and "--size" in capsys.readouterr().err

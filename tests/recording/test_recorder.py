@@ -239,12 +239,14 @@ def test_a_recorder_killed_with_sigkill_leaves_all_but_the_last_second(
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize(
-    ("target", "expect"),
-    [("/dev/full", "disk is full"), ("afile/run.mcap", "cannot create its directory")],
+    ("target", "expect", "code"),
+    [("/dev/full", "disk is full", 1), ("afile/run.mcap", "cannot create its directory", 2)],
 )
 def test_an_unwritable_output_is_one_clear_line(
-    tmp_path: Path, target: str, expect: str
+    tmp_path: Path, target: str, expect: str, code: int
 ) -> None:
+    """A full disk shows when the recorder writes (exit 1); a path that cannot be
+    created is refused before the recorder joins the fleet (bad usage, exit 2)."""
     (tmp_path / "afile").write_text("a file, not a directory")
     out = target if target.startswith("/") else str(tmp_path / target)
     proc = subprocess.run(
@@ -252,7 +254,7 @@ def test_an_unwritable_output_is_one_clear_line(
          "--overwrite", "-l", "tcp/127.0.0.1:0", "--no-multicast-scouting", "--duration", "2"],
         capture_output=True, text=True, timeout=50,
     )
-    assert proc.returncode == 1
+    assert proc.returncode == code
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expect in lines[0] and out in lines[0], proc.stderr
 

@@ -600,7 +600,8 @@ def test_agent_cli_refuses_in_one_line(
         timeout=20,
     )
     assert proc.returncode == code, proc.stderr
-    lines = proc.stderr.strip().splitlines()
+    # (the file's robots share the default start: the config warns, then the one error)
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ": warning: " not in ln]
     assert len(lines) == 1 and needle in lines[0]
     assert "Traceback" not in proc.stderr
 

@@ -346,7 +346,8 @@ def test_cli_without_sim_devices_is_usage_error(tmp_path: Path) -> None:
     )
     assert r.returncode == 2
     assert r.stdout == ""
-    lines = r.stderr.strip().splitlines()
+    # one robot: the config's warning that it is alone, then the one-line error
+    lines = [ln for ln in r.stderr.strip().splitlines() if ": warning: " not in ln]
     assert len(lines) == 1 and str(config) in lines[0] and "sim" in lines[0], r.stderr
 
 
