@@ -1,6 +1,8 @@
 """``fleet emulate`` and ``fleet agent``: the long-running processes of a fleet, the
 hardware emulator (:mod:`sim_hw.emulator`, the one place ``fleet`` imports ``sim_hw``)
-and one robot's agent (:mod:`fleet.runtime.agent`).
+and a robot's agent (:mod:`fleet.runtime.agent`), or several robots' agents in one
+process (``--robot r1,r2,r3,r4``, :func:`fleet.runtime.together.run_together`), for a
+computer that emulates more robots than it has cores for a process each.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from fleet.cli.common import (
 from fleet.errors import ConfigError, FleetError
 
 if TYPE_CHECKING:
+    import zenoh
     from rich.console import Console
 
     from fleet.config import FleetConfig, Robot
@@ -116,13 +119,24 @@ def _add_emulate(sub: Any) -> None:
         "firmware would (replies wait up to 1 ms; an agent's write no longer wakes it); "
         "threads: a thread per device and one for the world (the same bytes, more CPU)",
     )
+    em.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run the serving thread(s) SCHED_FIFO at priority N (1-99; needs root, "
+        "CAP_SYS_NICE or an rtprio limit), for an emulator that keeps time beside busy "
+        "agents: below theirs (docs/scaling.md: 5 under agents at 10); default 0, normal "
+        "scheduling",
+    )
     em.set_defaults(func=cmd_emulate)
 
 
 def _add_agent(sub: Any) -> None:
     ag = sub.add_parser(
         "agent",
-        help="the agent of one robot: estimator, consensus controller, motor board, Zenoh",
+        help="the agent of a robot (or several in one process): estimator, consensus "
+        "controller, motor board, Zenoh",
         description="Run robot ID's agent: read its motor board's encoders and its UWB "
         "tag, publish its State, run the consensus controller on its in-neighbours' "
         "States and drive the wheels, until Ctrl-C (SIGINT) or SIGTERM, or for "
@@ -130,12 +144,40 @@ def _add_agent(sub: Any) -> None:
         "--duration only zeroes the wheels; both exit 0. The robot is held still while "
         "a neighbour's data, its clock offset, the UWB fix or the motor link is missing "
         "or stale, and its velocity is capped near the walls ([safety] room) and near "
-        "other robots ([safety] min_separation).",
+        "other robots ([safety] min_separation). --robot r1,r2,r3,r4 runs several "
+        "robots' agents in this process, each with its own devices and Zenoh session, "
+        "their loops on one thread, each in its own slot of the period (for a computer "
+        "that emulates many robots, docs/scaling.md); a per-robot flag then takes ID=VALUE "
+        "(--motor r1=DEV, -l r1=ENDPOINT), a flag without ID= applies to every robot, "
+        "and a signal stops them all, every e-stop engaged.",
     )
     ag.add_argument("--config", "-C", required=True, metavar="F", help="fleet.toml (see examples/)")
-    ag.add_argument("--robot", required=True, metavar="ID", help="this robot's id")
-    ag.add_argument("--motor", metavar="DEV", help="motor board device or pyserial URL")
-    ag.add_argument("--uwb", metavar="DEV", help="UWB tag device or pyserial URL")
+    ag.add_argument(
+        "--robot",
+        required=True,
+        metavar="ID[,ID...]",
+        help="this robot's id; several, comma-separated, run in this one process",
+    )
+    ag.add_argument(
+        "--motor",
+        action="append",
+        default=[],
+        metavar="[ID=]DEV",
+        help="motor board device or pyserial URL (several robots: ID=DEV, repeated)",
+    )
+    ag.add_argument(
+        "--uwb",
+        action="append",
+        default=[],
+        metavar="[ID=]DEV",
+        help="UWB tag device or pyserial URL (several robots: ID=DEV, repeated)",
+    )
+    ag.add_argument(
+        "--devices-json",
+        metavar="FILE",
+        help="every robot's devices as fleet emulate --devices-json writes them "
+        '({"<id>": {"motor": PATH, "uwb": PATH}, ...}); --motor and --uwb override it',
+    )
     add_zenoh_flags(ag)
     ag.add_argument(
         "--release-estop",
@@ -145,9 +187,9 @@ def _add_agent(sub: Any) -> None:
     )
     ag.add_argument(
         "--clock-offset-ms",
-        type=float,
-        default=0.0,
-        metavar="MS",
+        action="append",
+        default=[],
+        metavar="[ID=]MS",
         help="add MS to this agent's wall clock, as on a robot without NTP (for tests of "
         "the clock-offset estimation on one host)",
     )
@@ -159,9 +201,12 @@ def _add_agent(sub: Any) -> None:
     )
     ag.add_argument(
         "--log",
-        metavar="FILE",
+        action="append",
+        default=[],
+        metavar="[ID=]FILE",
         help="write every control tick's inputs and outputs into this MCAP file, for "
-        "fleet replay --check (a write error is logged; the robot goes on)",
+        "fleet replay --check (a write error is logged; the robot goes on); several "
+        "robots: ID=FILE, repeated",
     )
     ag.add_argument(
         "--rt-priority",
@@ -170,7 +215,26 @@ def _add_agent(sub: Any) -> None:
         metavar="N",
         help="run the control loop's thread SCHED_FIFO at priority N (1-99; needs root, "
         "CAP_SYS_NICE or an rtprio limit): it then wakes on time on a busy computer "
-        "(docs/scaling.md); default 0, normal scheduling",
+        "(docs/scaling.md); with several robots their one loop thread; default 0, "
+        "normal scheduling",
+    )
+    ag.add_argument(
+        "--shared-session",
+        action="store_true",
+        help="several robots: one Zenoh session for all of them (listening on every "
+        "robot's -l, connected to every -e that is not one of them), so that their "
+        "messages to each other stay inside the process and cost about a third less CPU "
+        "(docs/scaling.md); not through netem proxies (those messages would skip the "
+        "links' delays), and not with [zenoh] security (one session, one identity)",
+    )
+    ag.add_argument(
+        "--rt-all-threads",
+        action="store_true",
+        help="with --rt-priority N: once every agent is open, every thread of this process "
+        "(Zenoh's, the serial readers') SCHED_FIFO at N too, so that no thread holding the "
+        "interpreter lock the loop needs waits behind other processes (as the jitter bench "
+        "runs 32 robots on 2 cores; it starves normal processes such as netem proxies: "
+        "docs/scaling.md)",
     )
     ag.set_defaults(func=cmd_agent)
 
@@ -198,6 +262,9 @@ class _FirstSignalStops:
 
 
 def cmd_emulate(args: argparse.Namespace) -> int:
+    from fleet.runtime.realtime import check_priority
+
+    check_priority(args.rt_priority)  # a bad number fails before the config is read
     cfg = load(args)
     emu, robots = _build_emulator(cfg, args)
     on_signal = _FirstSignalStops()
@@ -274,13 +341,23 @@ def _serve(
     devices, serve until --duration or a signal (_StopSignal), then stop it all."""
     import contextlib
 
+    from fleet.runtime.realtime import make_thread_normal, make_thread_realtime
     from sim_hw.emulator_control import EmulatorControlServer, write_control_file
     from sim_hw.truth_log import TruthLog
 
     truth: TruthLog | None = None
     control: EmulatorControlServer | None = None
     try:
-        emu.start()
+        # The serving threads (one, or a thread per device and the world's) inherit the
+        # priority from this thread as emu.start() makes them; this thread and what it
+        # starts later (truth log, control server) are normal again. A refusal comes
+        # first, before any pty exists.
+        make_thread_realtime(args.rt_priority, inherit=True, who="fleet emulate")
+        try:
+            emu.start()
+        finally:
+            if args.rt_priority:
+                make_thread_normal()
         if args.truth:
             try:
                 truth = TruthLog(emu.world, [r.id for r in robots], args.truth).start()
@@ -301,7 +378,7 @@ def _serve(
         devices = emu.devices()
         # The table first: a script that waits for the JSON may signal at once, and
         # the paths must have been shown by then.
-        _render_devices(emu, robots, console())
+        _render_devices(emu, robots, console(), args.rt_priority)
         if args.devices_json:
             _write_json_atomic(Path(args.devices_json), devices)
         deadline = None if args.duration is None else time.monotonic() + args.duration
@@ -326,7 +403,9 @@ def _serve(
         emu.stop()
 
 
-def _render_devices(emu: FleetEmulator, robots: Sequence[Robot], out: Console) -> None:
+def _render_devices(
+    emu: FleetEmulator, robots: Sequence[Robot], out: Console, rt_priority: int = 0
+) -> None:
     from rich.table import Table
 
     from fleet.config import SIM_DEVICE
@@ -347,6 +426,8 @@ def _render_devices(emu: FleetEmulator, robots: Sequence[Robot], out: Console) -
     ]
     if real:
         out.print("not emulated: " + ", ".join(real), highlight=False)
+    if rt_priority:
+        out.print(f"serving SCHED_FIFO {rt_priority} ({emu.serving})", highlight=False)
     out.print("Ctrl-C to stop")
     out.file.flush()
 
@@ -369,43 +450,238 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from fleet.runtime.agent import Agent
 
     cfg = load(args)
-    if args.robot not in cfg.robot_ids:
-        raise ConfigError(
-            str(args.config),
-            "robots",
-            f"no robot {args.robot!r}; the robots are {', '.join(cfg.robot_ids)}",
+    ids = _robot_ids(args.robot, cfg, str(args.config))
+    several = len(ids) > 1
+    # The agent's log is its record of every hold, guard action and e-stop. Several
+    # agents share it: each line then names its robot (fleet.runtime.together.RobotTag).
+    handler = logging.StreamHandler(sys.stderr)
+    if several:
+        from fleet.runtime.together import RobotTag
+
+        handler.addFilter(RobotTag())
+        handler.setFormatter(
+            logging.Formatter("%(asctime)s %(levelname)s [%(robot)s] %(message)s")
         )
-    # The agent's log is its record of every hold, guard action and e-stop.
-    logging.basicConfig(
-        level=logging.INFO,
-        format="%(asctime)s %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
-    zconf = zenoh_from_args(args, cfg)
-    if not math.isfinite(args.clock_offset_ms):
-        raise FleetError(f"--clock-offset-ms {args.clock_offset_ms}: give a finite number")
-    agent = Agent(
-        cfg,
-        args.robot,
-        motor_url=args.motor,
-        uwb_url=args.uwb,
-        zenoh=zconf,
-        clock_offset_ns=round(args.clock_offset_ms * 1e6),
-        release_estop=args.release_estop,
-        log_path=args.log,
-        rt_priority=args.rt_priority,
-    )
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    logging.basicConfig(level=logging.INFO, handlers=[handler])
+    if args.rt_all_threads and not args.rt_priority:
+        raise FleetError("--rt-all-threads: give the priority too, --rt-priority N")
+    plan = _agent_plan(args, ids, cfg)
+    shared = _shared_session_config(cfg, plan) if args.shared_session else None
+    agents = [
+        Agent(
+            cfg,
+            rid,
+            motor_url=p.motor,
+            uwb_url=p.uwb,
+            zenoh=None if shared is not None else zenoh_from_args(p.zenoh_args, cfg),
+            session=shared,
+            clock_offset_ns=round(p.clock_offset_ms * 1e6),
+            release_estop=args.release_estop,
+            log_path=p.log,
+            rt_priority=args.rt_priority,
+        )
+        for rid, p in plan.items()
+    ]
 
     with stop_on_signals() as stop:  # seen by the loop within one period
         try:
-            agent.run(stop, duration_s=args.duration)
+            if several or args.rt_all_threads:
+                from fleet.runtime.together import run_together
+
+                run_together(
+                    agents,
+                    stop,
+                    duration_s=args.duration,
+                    rt_all_threads=args.rt_priority if args.rt_all_threads else 0,
+                )
+            else:
+                agents[0].run(stop, duration_s=args.duration)
         except (FirmwareError, zenoh.ZError) as exc:
             raise FleetError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
-    st = agent.stats
-    print(
-        f"fleet agent {args.robot}: stopped after {st.loops} loops, {st.overruns} overruns, "
-        f"{st.safety_stops} safety stops, {st.published} states published"
-        + (", e-stop engaged" if st.estop_engaged else ""),
-        file=sys.stderr,
-    )
+        finally:
+            if shared is not None:
+                shared.close()  # type: ignore[no-untyped-call]
+    for agent in agents:
+        st = agent.stats
+        print(
+            f"fleet agent {agent.robot_id}: stopped after {st.loops} loops, {st.overruns} "
+            f"overruns, {st.safety_stops} safety stops, {st.published} states published"
+            + (", e-stop engaged" if st.estop_engaged else ""),
+            file=sys.stderr,
+        )
     return EXIT_OK
+
+
+class _AgentPlan:
+    """One robot's share of ``fleet agent``'s flags: its devices, Zenoh flags (a copy of
+    the parsed flags with only its own ``-l``/``-e`` and ``robot`` set to it, for
+    :func:`fleet.cli.common.zenoh_from_args`), tick log and clock offset."""
+
+    def __init__(
+        self,
+        motor: str | None,
+        uwb: str | None,
+        zenoh_args: argparse.Namespace,
+        log: str | None,
+        clock_offset_ms: float,
+    ) -> None:
+        self.motor = motor
+        self.uwb = uwb
+        self.zenoh_args = zenoh_args
+        self.log = log
+        self.clock_offset_ms = clock_offset_ms
+
+
+def _robot_ids(text: str, cfg: FleetConfig, source: str) -> list[str]:
+    """``--robot``'s ids, in order: each a robot of the config, none twice."""
+    ids = [part.strip() for part in text.split(",")]
+    if any(not rid for rid in ids):
+        raise FleetError(f"--robot {text}: give robot ids separated by commas, e.g. r1,r2")
+    for rid in ids:
+        if rid not in cfg.robot_ids:
+            raise ConfigError(
+                source, "robots", f"no robot {rid!r}; the robots are {', '.join(cfg.robot_ids)}"
+            )
+    twice = sorted({rid for rid in ids if ids.count(rid) > 1})
+    if twice:
+        raise FleetError(f"--robot {text}: {', '.join(twice)} given twice; give each robot once")
+    return ids
+
+
+def _per_robot(
+    flag: str,
+    values: Sequence[str],
+    ids: Sequence[str],
+    robots: Sequence[str],
+    *,
+    shared: bool = False,
+) -> tuple[dict[str, list[str]], list[str]]:
+    """Split a repeatable flag's ``values`` into ``ID=VALUE`` ones (per robot; ``ID`` a
+    robot of the config, ``robots``) and plain ones. A plain value is its robot's with
+    one robot; with several it applies to every robot when ``shared``, else it is
+    refused (one device or file cannot serve two)."""
+    mine: dict[str, list[str]] = {rid: [] for rid in ids}
+    common: list[str] = []
+    for value in values:
+        head, eq, rest = value.partition("=")
+        if eq and head in mine:
+            mine[head].append(rest)
+        elif eq and head in robots:
+            raise FleetError(
+                f"{flag} {value}: {head} is not one of --robot {','.join(ids)}; "
+                f"give {flag} ID=VALUE for one of those"
+            )
+        elif len(ids) == 1:
+            mine[ids[0]].append(value)
+        elif shared:
+            common.append(value)
+        else:
+            raise FleetError(
+                f"{flag} {value}: with several robots give each its own, "
+                f"{flag} {ids[0]}=VALUE (repeated)"
+            )
+    return mine, common
+
+
+def _last(values: list[str]) -> str | None:
+    """A single-valued flag given more than once: the last one counts, as argparse's own
+    flags do (LocalFleet.restart appends a new --log to an agent's command line)."""
+    return values[-1] if values else None
+
+
+def _agent_plan(
+    args: argparse.Namespace, ids: Sequence[str], cfg: FleetConfig
+) -> dict[str, _AgentPlan]:
+    """Each robot's :class:`_AgentPlan` from ``fleet agent``'s flags; a bad flag is one
+    line naming it (before any device or session is opened)."""
+    devices = _read_devices(args.devices_json) if args.devices_json else {}
+    known = cfg.robot_ids
+    motors, _ = _per_robot("--motor", args.motor, ids, known)
+    uwbs, _ = _per_robot("--uwb", args.uwb, ids, known)
+    logs, _ = _per_robot("--log", args.log, ids, known)
+    offsets, offset_all = _per_robot(
+        "--clock-offset-ms", args.clock_offset_ms, ids, known, shared=True
+    )
+    listens, listen_all = _per_robot("--listen", args.listen, ids, known, shared=True)
+    connects, connect_all = _per_robot("--connect", args.connect, ids, known, shared=True)
+    if len(ids) > 1:
+        for endpoint in listen_all:
+            # Several sessions of this process cannot all listen on one port.
+            if not endpoint.split("#", 1)[0].endswith(":0"):
+                raise FleetError(
+                    f"--listen {endpoint}: several robots cannot listen on one endpoint; "
+                    f"give each its own, -l {ids[0]}={endpoint}"
+                )
+    plan: dict[str, _AgentPlan] = {}
+    for rid in ids:
+        text = _last(offsets[rid]) or _last(offset_all) or "0"
+        try:
+            offset_ms = float(text)
+        except ValueError:
+            offset_ms = math.nan
+        if not math.isfinite(offset_ms):
+            raise FleetError(f"--clock-offset-ms {text}: give a finite number")
+        zargs = argparse.Namespace(**vars(args))
+        zargs.robot = rid  # the identity of [zenoh] security is the robot's
+        zargs.listen = [*listen_all, *listens[rid]]
+        zargs.connect = [*connect_all, *connects[rid]]
+        entry = devices.get(rid, {})
+        plan[rid] = _AgentPlan(
+            motor=_last(motors[rid]) or entry.get("motor"),
+            uwb=_last(uwbs[rid]) or entry.get("uwb"),
+            zenoh_args=zargs,
+            log=_last(logs[rid]),
+            clock_offset_ms=offset_ms,
+        )
+    return plan
+
+
+def _shared_session_config(cfg: FleetConfig, plan: dict[str, _AgentPlan]) -> zenoh.Session:
+    """``--shared-session``: one session for every robot of ``plan``, opened here
+    (before any device): it listens on every robot's endpoints and connects to every
+    endpoint none of them listens on."""
+    import zenoh
+
+    if cfg.zenoh.security != "none":
+        raise FleetError(
+            f"--shared-session: [zenoh] security is {cfg.zenoh.security!r}, which gives "
+            "each robot its own identity; leave --shared-session out"
+        )
+    listen: list[str] = []
+    for p in plan.values():
+        listen += [e for e in p.zenoh_args.listen if e not in listen]
+    connect: list[str] = []
+    for p in plan.values():
+        connect += [e for e in p.zenoh_args.connect if e not in listen and e not in connect]
+    zargs = argparse.Namespace(**vars(next(iter(plan.values())).zenoh_args))
+    zargs.listen, zargs.connect = listen, connect
+    try:
+        return zenoh.open(zenoh_from_args(zargs, cfg))
+    except zenoh.ZError as exc:
+        raise FleetError(f"--shared-session: {str(exc).splitlines()[0]}") from None
+
+
+def _read_devices(path: str) -> dict[str, dict[str, str]]:
+    """``--devices-json``: fleet emulate's ``{"<id>": {"motor": PATH, "uwb": PATH}}``."""
+    import json
+
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        if not isinstance(data, dict) or not all(
+            isinstance(v, dict) and all(isinstance(x, str) for x in v.values())
+            for v in data.values()
+        ):
+            raise TypeError
+    except FileNotFoundError:
+        raise FleetError(
+            f"--devices-json {path}: no such file (fleet emulate --devices-json FILE "
+            "writes it once the devices exist)"
+        ) from None
+    except (OSError, ValueError, TypeError):
+        raise FleetError(
+            f'--devices-json {path}: not a devices file ({{"r1": {{"motor": PATH, '
+            '"uwb": PATH}}, ...}}, as fleet emulate --devices-json writes)'
+        ) from None
+    return data

@@ -9,6 +9,23 @@ start. Its processes, all writing their logs into the run directory::
     fleet record -o run.mcap -e <every agent>      (with record=True; the agents then
                                                     also log to agents/<id>.mcap)
 
+Process layout (:func:`plan_layout`, :class:`AgentLayout`): up to
+:data:`ALONE_PER_CORE` robots per core (and at least :data:`ALONE_AT_LEAST`, the
+default four-robot demo), one ``fleet agent`` process per robot. Beyond that the
+computer has too few cores for a process per robot, and the agents go
+:data:`AGENTS_PER_PROCESS` to a process (``fleet agent --robot r1,r2,r3,r4
+--devices-json devices.json -l r1=... -e r2=...``: each agent still has its own
+devices, Zenoh session, port and proxies, so every link keeps its delay; their loops
+share one thread, each in its slot of the period); where this user may, that loop
+thread runs ``SCHED_FIFO`` :data:`AGENT_RT_PRIORITY` and the emulator's serving thread
+:data:`EMULATOR_RT_PRIORITY`, below it, so that neither waits behind the other
+processes (docs/scaling.md); where not, one line says why. A group's process is named
+``agent-r1+r2+r3+r4`` and logs into ``logs/agent-r1+r2+r3+r4.log``, every line tagged
+with its robot (``[r2]``), and ``logs/agent-<id>.log`` is a symlink to it; its exit
+status is each of its robots' in :meth:`LocalFleet.stop`'s codes (``agent-<id>``), and
+``agent-<id>`` names its process for :meth:`LocalFleet.kill` and ``restart``. Robots
+with ``extra_agent_args`` get a process of their own.
+
 Zenoh wiring (DESIGN.md pitfalls): every agent listens on its own free loopback port;
 multicast and gossip scouting are off so that no agent learns another's real endpoint,
 and a peer does not route for two others, so every pair of agents is connected once,
@@ -43,7 +60,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Self
@@ -51,8 +68,26 @@ from typing import IO, Any, Self
 from fleet.config import FleetConfig, to_toml
 from fleet.errors import FleetError
 from fleet.runtime.procs import die_with_parent
+from fleet.runtime.realtime import realtime_refusal
 
-__all__ = ["LOCALHOST", "LocalFleet", "PairLink", "free_port", "plan_links", "write_json_atomic"]
+__all__ = [
+    "AGENTS_PER_PROCESS",
+    "AGENT_RT_PRIORITY",
+    "ALONE_AT_LEAST",
+    "ALONE_PER_CORE",
+    "EMULATOR_RT_PRIORITY",
+    "LOCALHOST",
+    "AgentLayout",
+    "LocalFleet",
+    "PairLink",
+    "free_port",
+    "group_name",
+    "listen_port",
+    "machine_cores",
+    "plan_layout",
+    "plan_links",
+    "write_json_atomic",
+]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +110,35 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind((LOCALHOST, 0))
         return int(s.getsockname()[1])
+
+
+def _ephemeral_low() -> int:
+    try:
+        text = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text()
+        return int(text.split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
+
+
+def listen_port(taken: Collection[int] = ()) -> int:
+    """A free TCP port on 127.0.0.1 for an agent to listen on later, below the kernel's
+    ephemeral range where it can: a port from that range (:func:`free_port`) may be
+    taken meanwhile as the local end of any outgoing connection (the proxies', the
+    other agents'), and a group's later agents bind theirs a few seconds on (one run of
+    16 agents lost a port so)."""
+    import random
+
+    low = _ephemeral_low()
+    first = max(1024, min(10000, low - 1000))  # unprivileged, and a wide range
+    rng = random.Random()
+    for _ in range(50 if low - first >= 1000 else 0):
+        port = rng.randrange(first, low)
+        if port in taken:
+            continue
+        with socket.socket() as s, contextlib.suppress(OSError):
+            s.bind((LOCALHOST, port))
+            return port
+    return free_port()
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,6 +179,101 @@ def plan_links(cfg: FleetConfig) -> list[PairLink]:
     return out
 
 
+# Measured on 2 cores (docs/scaling.md, "The product's own layout"): 16 robots a process
+# each never drove (the emulated world fell behind 71 times in 40 s), 16 grouped by 4
+# converged; 8 grouped had the lower jitter. A fleet of ALONE_AT_LEAST robots keeps a
+# process each on any computer: one agent's crash then takes no other with it, which
+# the fault tests (tests/faults/, four robots) rely on.
+ALONE_PER_CORE = 2  # robots per core that still get a process each
+ALONE_AT_LEAST = 4  # ... and never fewer than this: the default four-robot demo
+AGENTS_PER_PROCESS = 4  # the bench's best grouping: 32 at 50 Hz on 2 cores
+AGENT_RT_PRIORITY = 10  # the agents' loop threads (as the bench's agents)
+EMULATOR_RT_PRIORITY = 5  # below the agents: the bench's emulator
+
+
+@dataclass(frozen=True, slots=True)
+class AgentLayout:
+    """How the agents of a local fleet are spread over processes: ``groups`` (robot ids
+    per ``fleet agent`` process, in start order), the agents' loop threads' and the
+    emulator's ``SCHED_FIFO`` priorities (0: normal scheduling), and ``note``, why they
+    are normal when the layout wanted them real-time (empty otherwise)."""
+
+    groups: tuple[tuple[str, ...], ...]
+    agent_rt: int = 0
+    emulator_rt: int = 0
+    note: str = ""
+
+    @property
+    def grouped(self) -> bool:
+        """Whether any process runs more than one agent."""
+        return any(len(g) > 1 for g in self.groups)
+
+    def describe(self) -> str:
+        """One line for the demo's progress: ``16 agents in 4 processes of 4, ...``."""
+        n = sum(len(g) for g in self.groups)
+        if not self.grouped:
+            return f"{n} agents, a process each"
+        sizes = sorted({len(g) for g in self.groups}, reverse=True)
+        what = f"{n} agents in {len(self.groups)} processes of {'/'.join(map(str, sizes))}"
+        if self.agent_rt:
+            what += f" (loops SCHED_FIFO {self.agent_rt}, the emulator {self.emulator_rt})"
+        return what
+
+
+def machine_cores() -> int:
+    """The cores this process may run on (its affinity; at least 1)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def plan_layout(
+    robot_ids: Sequence[str],
+    cores: int,
+    *,
+    alone: Collection[str] = (),
+    per_process: int = AGENTS_PER_PROCESS,
+    alone_per_core: int = ALONE_PER_CORE,
+    rt_refusal: str | None = "",
+) -> AgentLayout:
+    """The process layout of the module doc for ``robot_ids`` on ``cores`` (pure).
+
+    Up to ``alone_per_core * cores`` robots (and at least :data:`ALONE_AT_LEAST`): a
+    process each, normal scheduling. Beyond:
+    the robots not in ``alone`` in config order, in as few groups of at most
+    ``per_process`` as hold them, the sizes differing by one at most (10 robots: 4, 3,
+    3), and every robot of ``alone`` in a process of its own, the groups in the order
+    of their first robot; real-time priorities unless ``rt_refusal`` says why not (the
+    line of :func:`fleet.runtime.realtime.realtime_refusal`; None: do not use them).
+    """
+    if per_process < 1 or cores < 1:
+        raise ValueError(f"per_process and cores must be >= 1, got {per_process}, {cores}")
+    ids = list(robot_ids)
+    if len(ids) <= max(ALONE_AT_LEAST, alone_per_core * cores) or per_process == 1:
+        return AgentLayout(tuple((rid,) for rid in ids))
+    rest = [rid for rid in ids if rid not in alone]
+    n_groups = -(-len(rest) // per_process)
+    groups: list[tuple[str, ...]] = [(rid,) for rid in ids if rid in alone]
+    start = 0
+    for g in range(n_groups):
+        size = len(rest) // n_groups + (1 if g < len(rest) % n_groups else 0)
+        groups.append(tuple(rest[start : start + size]))
+        start += size
+    order = {rid: k for k, rid in enumerate(ids)}
+    groups.sort(key=lambda grp: order[grp[0]])
+    if rt_refusal is None:
+        return AgentLayout(tuple(groups))
+    if rt_refusal:
+        return AgentLayout(tuple(groups), note=rt_refusal)
+    return AgentLayout(tuple(groups), AGENT_RT_PRIORITY, EMULATOR_RT_PRIORITY)
+
+
+def group_name(robots: Sequence[str]) -> str:
+    """The process name of a group of agents: ``agent-r1``, ``agent-r1+r2+r3+r4``."""
+    return "agent-" + "+".join(robots)
+
+
 def _fleet_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "fleet.cli", *args]
 
@@ -132,9 +291,11 @@ class _Child:
 class LocalFleet:
     """The processes of one local run in ``run_dir`` (created if missing).
 
-    ``agent_args`` adds flags to every ``fleet agent``; ``extra_agent_args`` per robot.
-    ``record``: run ``fleet record`` into ``run.mcap`` and give every agent
-    ``--log agents/<id>.mcap``.
+    ``agent_args`` adds flags to every ``fleet agent``; ``extra_agent_args`` per robot
+    (such a robot gets a process of its own). ``record``: run ``fleet record`` into
+    ``run.mcap`` and give every agent ``--log agents/<id>.mcap``. ``layout``: the
+    agents' processes and priorities; None, :func:`plan_layout` for this computer (its
+    cores, and whether this user may use real-time scheduling).
     """
 
     cfg: FleetConfig
@@ -144,9 +305,25 @@ class LocalFleet:
     extra_agent_args: Mapping[str, Sequence[str]] = field(default_factory=dict)
     progress: Callable[[str], None] = lambda message: None
     record: bool = False
+    layout: AgentLayout | None = None
 
     def __post_init__(self) -> None:
         self.run_dir = Path(self.run_dir)
+        if self.layout is None:
+            ids, cores = self.cfg.robot_ids, machine_cores()
+            alone = set(self.extra_agent_args)
+            layout = plan_layout(ids, cores, alone=alone, rt_refusal=None)
+            if layout.grouped:  # only then is real-time scheduling wanted: ask
+                refusal = realtime_refusal(AGENT_RT_PRIORITY, "real-time priorities",
+                                           "fleet demo")
+                layout = plan_layout(ids, cores, alone=alone, rt_refusal=refusal)
+            self.layout = layout
+        placed = sorted(r for g in self.layout.groups for r in g)
+        if placed != sorted(self.cfg.robot_ids):
+            raise FleetError(
+                f"layout: its groups hold {', '.join(placed)}; give every robot of the "
+                f"config ({', '.join(self.cfg.robot_ids)}) once"
+            )
         self.config_path = self.run_dir / "fleet.toml"
         self.devices_path = self.run_dir / "devices.json"
         # the emulator's fault hooks (python -m sim_hw.emulator_control --control-file)
@@ -164,7 +341,7 @@ class LocalFleet:
         self.connect: dict[str, list[str]] = {}
         self.devices: dict[str, dict[str, str]] = {}
         self._children: list[_Child] = []
-        self._agents: dict[str, _Child] = {}
+        self._agents: dict[str, _Child] = {}  # robot id -> its agent's process
         self._stopped = False
 
     # -- lifecycle ---------------------------------------------------------------------
@@ -185,8 +362,14 @@ class LocalFleet:
         for stale in (self.devices_path, self.netem_path, self.endpoints_path, self.truth_path,
                       self.mcap_path, *self.agent_log_dir.glob("*.mcap")):
             stale.unlink(missing_ok=True)
+        for link in self.log_dir.glob("agent-*.log"):
+            if link.is_symlink():  # a grouped run's: this run's own log must not go there
+                link.unlink()
         self.config_path.write_text(to_toml(self.cfg), encoding="utf-8")
         self.zenoh_path.write_text(json.dumps(_ZENOH_FILE, indent=2) + "\n", encoding="utf-8")
+        layout = self.agent_layout
+        if layout.note:
+            self.progress(f"real-time priorities off, so the loops may run late: {layout.note}")
         self.progress("starting the emulator")
         self._spawn(
             "emulate",
@@ -202,9 +385,12 @@ class LocalFleet:
                 str(self.seed),
                 "--control-file",
                 str(self.emulator_control_path),
+                *(("--rt-priority", str(layout.emulator_rt)) if layout.emulator_rt else ()),
             ),
         )
-        self.ports = {rid: free_port() for rid in self.cfg.robot_ids}
+        self.ports = {}
+        for rid in self.cfg.robot_ids:
+            self.ports[rid] = listen_port(self.ports.values())
         spec = {
             "seed": self.seed,
             "links": {
@@ -239,32 +425,12 @@ class LocalFleet:
                 f"tcp/{LOCALHOST}:{self.ports[p.server]}" if p.direct else proxies[p.name]
             )
             self.connect[p.client].append(endpoint)
-        self.progress(f"starting {len(self.cfg.robots)} agents")
-        for rid in self.cfg.robot_ids:
-            args = [
-                "agent",
-                "--config",
-                str(self.config_path),
-                "--robot",
-                rid,
-                "--motor",
-                self.devices[rid]["motor"],
-                "--uwb",
-                self.devices[rid]["uwb"],
-                "-c",
-                str(self.zenoh_path),
-                "-l",
-                self.endpoint(rid),
-                "--no-multicast-scouting",
-                "--no-gossip-scouting",
-                *self.agent_args,
-                *self.extra_agent_args.get(rid, ()),
-            ]
-            if self.record:
-                args += ["--log", str(self.agent_log(rid))]
-            for endpoint in self.connect[rid]:
-                args += ["-e", endpoint]
-            self._agents[rid] = self._spawn(f"agent-{rid}", _fleet_cmd(*args))
+        self.progress(f"starting {layout.describe()}")
+        for group in layout.groups:
+            if len(group) == 1:
+                self._spawn_agent(group[0])
+            else:
+                self._spawn_group(group, layout.agent_rt)
         if self.record:
             self.progress(f"recording into {self.mcap_path}")
             args = [
@@ -275,6 +441,81 @@ class LocalFleet:
             for rid in self.cfg.robot_ids:
                 args += ["-e", self.endpoint(rid)]
             self._spawn("record", _fleet_cmd(*args))
+
+    def _spawn_agent(self, rid: str) -> None:
+        """One robot's own ``fleet agent`` process, as it always was."""
+        args = [
+            "agent",
+            "--config",
+            str(self.config_path),
+            "--robot",
+            rid,
+            "--motor",
+            self.devices[rid]["motor"],
+            "--uwb",
+            self.devices[rid]["uwb"],
+            "-c",
+            str(self.zenoh_path),
+            "-l",
+            self.endpoint(rid),
+            "--no-multicast-scouting",
+            "--no-gossip-scouting",
+            *self.agent_args,
+            *self.extra_agent_args.get(rid, ()),
+        ]
+        if self.record:
+            args += ["--log", str(self.agent_log(rid))]
+        for endpoint in self.connect[rid]:
+            args += ["-e", endpoint]
+        self._agents[rid] = self._spawn(group_name((rid,)), _fleet_cmd(*args))
+
+    def _spawn_group(self, group: Sequence[str], rt_priority: int) -> None:
+        """One ``fleet agent --robot a,b,c`` process for ``group``: the same devices,
+        ports and proxies per robot as a process each would have (``ID=`` flags)."""
+        args = [
+            "agent",
+            "--config",
+            str(self.config_path),
+            "--robot",
+            ",".join(group),
+            "--devices-json",
+            str(self.devices_path),
+            "-c",
+            str(self.zenoh_path),
+            "--no-multicast-scouting",
+            "--no-gossip-scouting",
+        ]
+        if rt_priority:
+            args += ["--rt-priority", str(rt_priority)]  # agent_args may override it
+        args += self.agent_args
+        for rid in group:
+            args += ["-l", f"{rid}={self.endpoint(rid)}"]
+            args += [a for endpoint in self.connect[rid] for a in ("-e", f"{rid}={endpoint}")]
+            if self.record:
+                args += ["--log", f"{rid}={self.agent_log(rid)}"]
+        name = group_name(group)
+        child = self._spawn(name, _fleet_cmd(*args))
+        for rid in group:
+            self._agents[rid] = child
+            # logs/agent-<id>.log still finds the robot's lines (tagged [<id>])
+            link = self.log_dir / f"agent-{rid}.log"
+            link.unlink(missing_ok=True)
+            link.symlink_to(child.log_path.name)
+
+    @property
+    def agent_layout(self) -> AgentLayout:
+        """The agents' processes and priorities (the ``layout`` given or planned)."""
+        assert self.layout is not None  # set by __post_init__
+        return self.layout
+
+    def agent_process(self, robot_id: str) -> str:
+        """The name of the process that runs robot ``robot_id``'s agent (``agent-r2``,
+        or its group's ``agent-r1+r2+r3+r4``)."""
+        for group in self.agent_layout.groups:
+            if robot_id in group:
+                return group_name(group)
+        raise FleetError(f"no robot {robot_id!r} in this fleet; there are "
+                         f"{', '.join(self.cfg.robot_ids)}")
 
     @property
     def started(self) -> bool:
@@ -301,11 +542,9 @@ class LocalFleet:
 
     def tail(self, name: str, lines: int = 5) -> str:
         """The last lines of a child's log, for error messages."""
-        for c in self._children:
-            if c.name == name:
-                with contextlib.suppress(OSError):
-                    text = c.log_path.read_text(encoding="utf-8", errors="replace")
-                    return "\n".join(text.strip().splitlines()[-lines:])
+        with contextlib.suppress(FleetError, OSError):
+            text = self._child(name).log_path.read_text(encoding="utf-8", errors="replace")
+            return "\n".join(text.strip().splitlines()[-lines:])
         return ""
 
     def stop(self) -> dict[str, int | None]:
@@ -333,6 +572,10 @@ class LocalFleet:
                     c.proc.wait()
                 codes[c.name] = c.proc.returncode
                 c.log_file.close()
+        # A group's status is each of its robots' (the demo's summary reads agent-<id>).
+        for rid, child in self._agents.items():
+            if child.name in codes:
+                codes.setdefault(f"agent-{rid}", codes[child.name])
         return codes
 
     def __enter__(self) -> Self:
@@ -346,7 +589,8 @@ class LocalFleet:
         return [c.proc.pid for c in self._children]
 
     def names(self) -> list[str]:
-        """The children's names: ``emulate``, ``netem``, ``agent-<id>``, ``record``."""
+        """The children's names: ``emulate``, ``netem``, ``agent-<id>`` (a group's
+        ``agent-<id>+<id>...``), ``record``."""
         return [c.name for c in self._children]
 
     def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = STOP_TIMEOUT_S,
@@ -365,15 +609,17 @@ class LocalFleet:
         """Start child ``name`` again with its command line (plus ``extra_args``), as a
         supervisor would after a crash; it must have exited. Its log goes on in the same
         file. Call it from a thread that lives as long as the fleet (the main thread):
-        the child's ``PR_SET_PDEATHSIG`` fires when the *thread* that started it ends."""
+        the child's ``PR_SET_PDEATHSIG`` fires when the *thread* that started it ends.
+        ``agent-<id>`` of a grouped robot names its group's process (all its robots)."""
         c = self._child(name)
         if c.proc.poll() is None:
-            raise FleetError(f"{name} is still running; kill it first")
+            raise FleetError(f"{c.name} is still running; kill it first")
         c.log_file.close()
         self._children.remove(c)
-        child = self._spawn(name, [*c.cmd, *extra_args], append=True)
-        if name.startswith("agent-"):
-            self._agents[name[len("agent-"):]] = child
+        child = self._spawn(c.name, [*c.cmd, *extra_args], append=True)
+        for rid, old in list(self._agents.items()):
+            if old is c:
+                self._agents[rid] = child
 
     def pid(self, name: str) -> int:
         return self._child(name).proc.pid
@@ -382,6 +628,10 @@ class LocalFleet:
         for c in self._children:
             if c.name == name:
                 return c
+        # agent-<id> of a robot whose agent runs in a group: the group's process
+        grouped = self._agents.get(name.removeprefix("agent-"))
+        if name.startswith("agent-") and grouped is not None and grouped in self._children:
+            return grouped
         raise FleetError(f"no process {name!r} in this fleet; there are {', '.join(self.names())}")
 
     # -- helpers -----------------------------------------------------------------------
