@@ -455,6 +455,18 @@ def _matrix(t: _Triples, dense: bool) -> FloatArray | sp.csr_matrix:
     return sp.csr_matrix((vals, (rows, cols)), shape=shape)
 
 
+def _triples(rows: Sequence[tuple[int, Expr]], shape: tuple[int, int]) -> _Triples:
+    """The (row, expression) pairs as a matrix's nonzero triples."""
+    out: _Triples = ([], [], [], shape)
+    for r, expr in rows:
+        for c, v in expr.items():
+            if v != 0.0:
+                out[0].append(r)
+                out[1].append(c)
+                out[2].append(v)
+    return out
+
+
 @dataclass(frozen=True)
 class _StepParts:
     """One step of the hyperperiod with the law left open: the next state is
@@ -484,35 +496,14 @@ class _Step:
         n, size = self.m.topology.n, self.lay.size
         for i in range(n):
             self.robot(i)
-        rows: list[int] = []
-        cols: list[int] = []
-        vals: list[float] = []
-        drows: list[int] = []
-        dcols: list[int] = []
-        dvals: list[float] = []
-        for r in range(size):
-            for c, v in self.get(r).items():
-                if v == 0.0:
-                    continue
-                if c < size:
-                    rows.append(r)
-                    cols.append(c)
-                    vals.append(v)
-                else:
-                    drows.append(r)
-                    dcols.append(c - size)
-                    dvals.append(v)
-        erows: list[int] = []
-        ecols: list[int] = []
-        evals: list[float] = []
-        for i, pair in self.estimates.items():
-            for which, expr in enumerate(pair):
-                for c, v in expr.items():
-                    erows.append(2 * i + which)
-                    ecols.append(c)
-                    evals.append(v)
-        return _StepParts((rows, cols, vals, (size, size)), (drows, dcols, dvals, (size, n)),
-                          (erows, ecols, evals, (2 * n, size)))
+        rows = [(r, self.get(r)) for r in range(size)]
+        # the state's columns, then the law's u columns (one per robot) after them
+        free = [(r, {c: v for c, v in e.items() if c < size}) for r, e in rows]
+        drive = [(r, {c - size: v for c, v in e.items() if c >= size}) for r, e in rows]
+        estimate = [(2 * i + which, expr) for i, pair in self.estimates.items()
+                    for which, expr in enumerate(pair)]
+        return _StepParts(_triples(free, (size, size)), _triples(drive, (size, n)),
+                          _triples(estimate, (2 * n, size)))
 
     def robot(self, i: int) -> None:
         lay = self.lay
