@@ -114,15 +114,16 @@ def _agents(
     assert errors == {}, errors
 
 
-def _offsets(agents: dict[str, Agent]) -> dict[str, tuple[int, int]]:
-    """Each user's estimate of r1's offset (ns) and the offset steps it has seen."""
+def _offsets(agents: dict[str, Agent]) -> dict[str, tuple[int, int, float]]:
+    """Each user's estimate of r1's offset (ns), the offset steps it has seen, and the
+    one-way delay (ns) of the sample the estimate came from: its error bound."""
     out = {}
     for user in USERS:
         sync = agents[user].peers.clock_sync
         assert sync is not None
         est = sync.estimate(JUMPED)
         assert est is not None, user
-        out[user] = (est.offset_ns, sync.steps(JUMPED))
+        out[user] = (est.offset_ns, sync.steps(JUMPED), est.delay_ns)
     return out
 
 
@@ -155,7 +156,13 @@ def test_a_wall_clock_step_on_a_running_robot_changes_nothing(tmp_path: Path) ->
             now = _offsets(agents)
             for user in USERS:
                 assert now[user][1] == before[user][1], (user, now, before)  # no step seen
-                assert abs(now[user][0] - before[user][0]) < 1_000_000, (user, now, before)
+                # Two estimates of the same (unstepped) offset differ by at most the sum
+                # of their error bounds (each sample's offset is within its one-way
+                # delay of the truth); a fixed 1 ms failed on CI, where all three agents
+                # share one process and the best sample's delay was over 0.6 ms.
+                bound = now[user][2] + before[user][2] + 200_000
+                assert abs(now[user][0] - before[user][0]) < bound, (user, now, before)
+                assert abs(now[user][0] - before[user][0]) < 20_000_000  # far from 5 s
             assert {r: a.stats.safety_stops for r, a in agents.items()} == stops
             assert all(not a.stats.stopped for a in agents.values())
     end = time.time()

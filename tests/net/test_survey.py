@@ -115,6 +115,8 @@ def survey_pair(
 
 @dataclass
 class PathLatency:
+    """The path's best (minimum) latency each way, ms."""
+
     back_ms: float  # the reply's way (one_way in "clock" mode)
     forward_ms: float  # the query's way: it also holds part of session.get() (fleet.net.bus)
 
@@ -122,14 +124,17 @@ class PathLatency:
 @pytest.fixture(scope="module")
 def path() -> PathLatency:
     """The path's own one-way latency, measured alongside: the proxy with no delay and
-    two Zenoh hops (medians, ms). It is a few tenths of a ms on a quiet machine and has
-    reached a whole ms on a busy one, so the tests below judge what netem adds, within
-    a millisecond, on top of it."""
+    two Zenoh hops (each way's best sample, ms). The tests below judge what netem adds,
+    within a millisecond, on top of it, on each link's best sample too: netem's delay
+    is fixed and queueing only adds to it, so the minimum is what the link is. (The
+    medians were judged before: under load they ran 3.9 and 5.5 ms over a delay whose
+    path median had been 1.7 ms a minute earlier - the scheduling of that moment, not
+    the survey's error.)"""
     none = Impairment(delay_ms=0.0)
     with survey_pair(none, none) as pair:
         answers, _ = pair.survey(SurveyRequest(samples=20, warmup_s=0.1))
     row = link_report(answers["r2"].links["r1"], "clock", 20.0, 0.0)
-    out = PathLatency(row["one_way_stats_ms"]["median"], row["forward_ms"]["median"])
+    out = PathLatency(row["one_way_stats_ms"]["min"], row["forward_ms"]["min"])
     assert 0.0 < out.back_ms < 5.0 and 0.0 < out.forward_ms < 5.0, row
     return out
 
@@ -156,8 +161,9 @@ def test_symmetric_links_measured_within_a_millisecond(delay_ms: float, path_ms:
         assert report["delay_estimate"] == mode
         for row in report["links"]:
             assert row["samples"] == 10 and row["lost"] == 0
-            assert delay_ms <= row["one_way_stats_ms"]["median"] < delay_ms + path_ms + 1.0, row
-            assert 2 * delay_ms <= row["rtt_ms"]["median"] < 2 * (delay_ms + path_ms + 1.0), row
+            assert delay_ms <= row["one_way_stats_ms"]["min"] < delay_ms + path_ms + 1.0, row
+            assert 2 * delay_ms <= row["rtt_ms"]["min"] < 2 * (delay_ms + path_ms + 1.0), row
+            assert row["one_way_stats_ms"]["median"] >= delay_ms, row  # never early
             assert abs(row["offset_ms"]) < 1.0, row  # one host, one clock
             assert row["sampling_ms"] == 20.0 and row["processing_ms"] == PROCESSING_MS
             want = {"rtt": row["rtt_ms"]["max"], "half_rtt": row["rtt_ms"]["max"] / 2,
@@ -178,14 +184,14 @@ def test_asymmetric_pair_clock_mode_sees_each_direction(path: PathLatency) -> No
     cfg = _cfg(0.025)
     clock = {(r["from"], r["to"]): r for r in ping_report(cfg, answers, "clock")["links"]}
     top = max(path.back_ms, path.forward_ms) + 1.0
-    assert 40.0 <= clock[("r1", "r2")]["one_way_stats_ms"]["median"] < 40.0 + path.back_ms + 1
-    assert 10.0 <= clock[("r2", "r1")]["one_way_stats_ms"]["median"] < 10.0 + path.back_ms + 1
+    assert 40.0 <= clock[("r1", "r2")]["one_way_stats_ms"]["min"] < 40.0 + path.back_ms + 1
+    assert 10.0 <= clock[("r2", "r1")]["one_way_stats_ms"]["min"] < 10.0 + path.back_ms + 1
     # and the other direction of each exchange (the query's way) is the other delay
-    assert 10.0 <= clock[("r1", "r2")]["forward_ms"]["median"] < 10.0 + path.forward_ms + 1
+    assert 10.0 <= clock[("r1", "r2")]["forward_ms"]["min"] < 10.0 + path.forward_ms + 1
     half = ping_report(cfg, answers, "half_rtt")
     assert half["delay_estimate"] == "half_rtt"
     for row in half["links"]:
-        assert 25.0 <= row["one_way_stats_ms"]["median"] < 25.0 + top, row
+        assert 25.0 <= row["one_way_stats_ms"]["min"] < 25.0 + top, row
         assert row["forward_ms"] is None
         # NTP reads the asymmetry as a clock offset of half of it (15 ms)
         assert abs(abs(row["offset_ms"]) - 15.0) < 1.0, row
@@ -230,7 +236,7 @@ def test_clock_offset_is_estimated_and_one_way_stays_right(
     assert abs(rows[("r1", "r2")]["offset_ms"] + offset_s * 1e3) < 1.0
     assert abs(rows[("r2", "r1")]["offset_ms"] - offset_s * 1e3) < 1.0
     for row in rows.values():
-        assert 30.0 <= row["one_way_stats_ms"]["median"] < 30.0 + path_ms + 1.0, row
+        assert 30.0 <= row["one_way_stats_ms"]["min"] < 30.0 + path_ms + 1.0, row
     assert report["warnings"] == []
     with pytest.raises(SurveyError, match="clocks are not synchronised"):
         ping_report(cfg, answers, "clock")
