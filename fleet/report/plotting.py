@@ -14,10 +14,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from fleet.analysis.formation import Trajectories
     from fleet.analysis.sim import SimResult
 
-__all__ = ["plot_demo", "plot_run"]
+__all__ = ["LEAD_IN_S", "demo_figure", "plot_demo", "plot_run"]
 
 FloatArray = NDArray[np.float64]
 
@@ -112,6 +114,9 @@ def plot_run(result: SimResult, path: str | os.PathLike[str], title: str | None 
     fig.savefig(os.fspath(path), format="png", dpi=100)
 
 
+LEAD_IN_S = 1.0  # the demo's plot starts this long before the first motion
+
+
 def plot_demo(
     traj: Trajectories,
     offsets: FloatArray,
@@ -121,15 +126,38 @@ def plot_demo(
     title: str,
     model: tuple[FloatArray, FloatArray] | None = None,
 ) -> None:
+    """Draw :func:`demo_figure` to a PNG at ``path``."""
+    fig = demo_figure(traj, offsets, room, title=title, model=model)
+    fig.savefig(os.fspath(path), format="png", dpi=100)
+
+
+def demo_figure(
+    traj: Trajectories,
+    offsets: FloatArray,
+    room: tuple[tuple[float, float], tuple[float, float]],
+    *,
+    title: str,
+    model: tuple[FloatArray, FloatArray] | None = None,
+) -> Figure:
     """A demo run: the paths in the room (start o, end x, the formation's final shape
-    dashed) beside x(t), y(t), v_x(t), v_y(t); the model's positions dashed if given."""
+    dotted) beside x(t), y(t), v_x(t), v_y(t) (the model's positions dashed if given),
+    and below them the formation error and the velocity spread over time with the
+    thresholds the demo judges convergence by. Time runs from the first motion; the
+    idle start-up before it is cut to :data:`LEAD_IN_S`."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Rectangle
 
-    fig = Figure(figsize=(15, 7.2), layout="constrained")
+    from fleet.analysis.formation import (
+        FORMATION_TOL_M,
+        VELOCITY_TOL_MPS,
+        formation_error,
+        velocity_spread,
+    )
+
+    fig = Figure(figsize=(15, 9.6), layout="constrained")
     FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(2, 3)
+    grid = fig.add_gridspec(3, 3)
     room_ax = fig.add_subplot(grid[:, 0])
     ax = {
         ("x", 0): fig.add_subplot(grid[0, 1]),
@@ -137,34 +165,60 @@ def plot_demo(
     }
     ax[("v", 0)] = fig.add_subplot(grid[1, 1], sharex=ax[("x", 0)])
     ax[("v", 1)] = fig.add_subplot(grid[1, 2], sharex=ax[("x", 1)])
+    err_ax = fig.add_subplot(grid[2, 1], sharex=ax[("x", 0)])
+    spread_ax = fig.add_subplot(grid[2, 2], sharex=ax[("x", 1)])
     n = len(traj.ids)
     colors = _colors(n)
     (x0, y0), (x1, y1) = room
-    room_ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5, color="0.3"))
+    room_ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5, color="0.3",
+                                label="room"))
     t0 = traj.start_time()
-    t_rel = traj.t - (t0 if t0 is not None else (traj.t[0] if len(traj) else 0.0))
+    origin = t0 if t0 is not None else (float(traj.t[0]) if len(traj) else 0.0)
+    # The start-up before the first motion (agents coming up, the fleet waiting for its
+    # slowest member) is several seconds of flat lines: keep only a short lead-in.
+    keep = traj.t >= origin - LEAD_IN_S
+    t_rel = traj.t[keep] - origin
+    pos = traj.pos[keep]
+    vel = traj.vel[keep]
+    named = _MAX_LEGEND if n <= _MAX_LEGEND else 6
     for i, rid in enumerate(traj.ids[:_MAX_LINES]):
         c = colors[i]
-        if len(traj):
-            p = traj.pos[:, i]
-            room_ax.plot(p[:, 0], p[:, 1], color=c, lw=1.0, label=rid if i < _MAX_LEGEND else None)
+        label = rid if i < named else None
+        if len(t_rel):
+            p = pos[:, i]
+            room_ax.plot(p[:, 0], p[:, 1], color=c, lw=1.0, label=label)
             room_ax.plot(*p[0], "o", color=c, ms=5)
             room_ax.plot(*p[-1], "x", color=c, ms=7)
             for a in (0, 1):
-                ax[("x", a)].plot(t_rel, p[:, a], color=c, lw=1.0, label=rid)
-                ax[("v", a)].plot(t_rel, traj.vel[:, i, a], color=c, lw=1.0)
+                ax[("x", a)].plot(t_rel, p[:, a], color=c, lw=1.0, label=label)
+                ax[("v", a)].plot(t_rel, vel[:, i, a], color=c, lw=1.0, label=label)
         if model is not None:
             t_m, pos_m = model
             for a in (0, 1):
                 ax[("x", a)].plot(
-                    t_m - (t0 if t0 is not None else t_m[0]), pos_m[:, i, a],
-                    color=c, lw=1.0, ls="--", alpha=0.8,
+                    t_m - origin, pos_m[:, i, a], color=c, lw=1.0, ls="--", alpha=0.8,
+                    label="fleet sim" if i == 0 else None,
                 )
-    if len(traj):
-        final = traj.pos[-1] - offsets
+    if len(t_rel):
+        final = pos[-1] - offsets
         centre = final.mean(axis=0)
         shape = np.vstack([offsets + centre, (offsets + centre)[:1]])
         room_ax.plot(shape[:, 0], shape[:, 1], ls=":", color="0.5", lw=1.0, label="formation")
+        err_ax.plot(t_rel, formation_error(pos, offsets) * 100.0, color="C0", lw=1.0,
+                    label="formation error (RMS)")
+        spread_ax.plot(t_rel, velocity_spread(vel) * 100.0, color="C1", lw=1.0,
+                       label="velocity spread (max)")
+    err_ax.axhline(FORMATION_TOL_M * 100.0, color="0.4", ls="--", lw=1.0,
+                   label=f"{FORMATION_TOL_M * 100:g} cm: converged below")
+    spread_ax.axhline(VELOCITY_TOL_MPS * 100.0, color="0.4", ls="--", lw=1.0,
+                      label=f"{VELOCITY_TOL_MPS * 100:g} cm/s: converged below")
+    for panel, unit in ((err_ax, "formation error (cm)"), (spread_ax, "velocity spread (cm/s)")):
+        panel.set_yscale("symlog", linthresh=1.0)
+        panel.set_ylim(bottom=0.0)
+        panel.set_ylabel(unit)
+        panel.set_xlabel("time since the first motion (s)")
+        panel.grid(True, alpha=0.3)
+        panel.legend(fontsize="small", loc="upper right")
     room_ax.set_aspect("equal")
     room_ax.set_xlim(x0 - 0.2, x1 + 0.2)
     room_ax.set_ylim(y0 - 0.2, y1 + 0.2)
@@ -173,14 +227,16 @@ def plot_demo(
     room_ax.set_title("paths (o start, x end)")
     room_ax.legend(fontsize="small", loc="upper right")
     room_ax.grid(True, alpha=0.3)
+    legend_cols = 2 if min(n, named) > 6 else 1
     for a, name in ((0, "x"), (1, "y")):
         ax[("x", a)].set_ylabel(f"position {name} (m)")
         ax[("x", a)].set_title(
             f"{name} axis" + (" (dashed: fleet sim, same starts and delays)" if model else "")
         )
         ax[("v", a)].set_ylabel(f"velocity v_{name} (m/s)")
-        ax[("v", a)].set_xlabel("time since the first motion (s)")
         for k in ("x", "v"):
             ax[(k, a)].grid(True, alpha=0.3)
+            if len(t_rel):
+                ax[(k, a)].legend(fontsize="x-small", loc="upper right", ncols=legend_cols)
     fig.suptitle(title)
-    fig.savefig(os.fspath(path), format="png", dpi=100)
+    return fig
