@@ -209,6 +209,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from fleet.analysis.sim import SimProblem, noise_from_config, simulate
+    from fleet.analysis.topology import Topology
     from fleet.report.render import render_sim
 
     cfg = load(args)
@@ -243,6 +244,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
             progress=lambda f: bar.update(task, completed=f),
         )
     summary = result.summary()
+    summary["zeta"] = _zeta_used(cfg, args.noise)
+    summary["spanning_tree"] = Topology.from_config(cfg).has_spanning_tree()
     if args.plot:
         from fleet.report.plotting import plot_run
 
@@ -253,6 +256,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     else:
         render_sim(summary, console(), source=str(args.config))
     return EXIT_OK if summary["converged"] else EXIT_UNSTABLE
+
+
+def _zeta_used(cfg: FleetConfig, mode: str) -> dict[str, Any]:
+    """What ``--noise`` made of zeta, beside the range ``fleet analyze`` judges."""
+    lo, hi = float(cfg.fleet.noise_floor), float(cfg.fleet.noise_bound)
+    used = {"none": [1.0, 1.0], "constant": [hi, hi]}.get(mode, [lo, hi])
+    return {"noise": mode, "min": used[0], "max": used[1], "analyzed": [lo, hi]}
 
 
 def _sim_title(args: argparse.Namespace) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 if TYPE_CHECKING:
@@ -187,11 +188,36 @@ def render_sim(r: dict[str, Any], out: Console, source: str) -> None:
         f"(initial {r['initial_position_spread']:.3g} m), "
         f"velocity spread {r['velocity_spread']:.3g} m/s, max |state| {r['max_abs_state']:.3g}"
     )
+    zeta = r.get("zeta")
+    if zeta:
+        out.print(escape(_zeta_line(zeta)))
+    if r.get("spanning_tree") is False:
+        out.print(
+            "[bold red]the links have no spanning tree[/]: "
+            + escape(
+                "no robot's state reaches every other robot, so the fleet cannot agree on "
+                "one formation; add [[links]] until one robot reaches all the others"
+            )
+        )
     if r.get("runs_summary"):
         rs = r["runs_summary"]
         out.print(f"{r['runs']} runs: {rs}")
     if r.get("plot"):
         out.print(f"plot: {r['plot']}")
+
+
+def _zeta_line(zeta: dict[str, Any]) -> str:
+    lo, hi = zeta["min"], zeta["max"]
+    used = f"zeta = {lo:g}" if lo == hi else f"zeta(t) {zeta['noise']} in [{lo:g}, {hi:g}]"
+    a_lo, a_hi = zeta["analyzed"]
+    line = f"{used} (--noise {zeta['noise']})"
+    if (lo, hi) != (a_lo, a_hi):
+        line += (
+            f"; fleet analyze judges every zeta in [{a_lo:g}, {a_hi:g}] "
+            "([fleet] noise_floor, noise_bound), so its verdict can differ: "
+            f"--noise constant simulates zeta = {a_hi:g}"
+        )
+    return line
 
 
 _ESTIMATE_NOTE = {
