@@ -294,11 +294,15 @@ def delay_scale_margin(loop: DelayScaledLoop, zeta: float, s_max: float | None =
         if loop.dense:
             phis, e = loop.monodromies(chunk, zeta)
             sure = _certainly_stable(phis, e, matched)
+    # A breakpoint at the cap itself starts a piece of no length, whose probe a hair
+    # inside would lie past the cap (a delay times the cap falling on a tick).
+    points = points[points < s_max]
         else:
             sure = np.zeros(len(chunk), dtype=bool)
         for k in range(len(chunk)):
             if not sure[k]:
                 if loop.dense:
+    probes = np.minimum(probes, s_max)
                     r = _radius(phis[k], e, matched, span)
                 else:
                     r = loop_radius(loop, float(chunk[k]), zeta)
