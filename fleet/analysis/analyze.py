@@ -10,6 +10,9 @@ the exit status follows: by default the loop as built (:mod:`fleet.analysis.asbu
 the sampled controller, the integrated velocity command, the wheels' lag, the
 estimator, the wait for each receiver's tick), or the ideal one with ``plant="ideal"``.
 The uniform-delay figures (``exact_tau_max`` and Lemma 2) are the ideal model's.
+Every verdict includes the law's damping ``[gains] k3`` (:mod:`fleet.control.controller`)
+except Lemma 2 and Theorems 1-2, which are the paper's own statements about its law
+(``k3 = 0``; with ``k3 > 0`` Lemma 2's bound is still sufficient, no longer necessary).
 """
 
 from __future__ import annotations
@@ -73,7 +76,7 @@ def analyze(
 ) -> dict[str, Any]:
     """The analysis report of docs/reference.md (``fleet analyze --json``)."""
     topo = topo or Topology.from_config(cfg)
-    k1, k2 = cfg.gains.k1, cfg.gains.k2
+    k1, k2, k3 = cfg.gains.k1, cfg.gains.k2, cfg.gains.k3
     z_lo, z_hi = cfg.fleet.noise_floor, cfg.fleet.noise_bound
     eigs = topo.eigenvalues()
     spanning = topo.has_spanning_tree()
@@ -85,7 +88,7 @@ def analyze(
         "connected": topo.is_connected(),
         "eigenvalues": [[float(x.real), float(x.imag)] for x in eigs],
         "spanning_tree": spanning,
-        "gains": {"k1": k1, "k2": k2},
+        "gains": {"k1": k1, "k2": k2, "k3": k3},
         "zeta_range": [z_lo, z_hi],
         "self_delay": cfg.fleet.self_delay,
         "max_delay": max(link_delays, default=0.0),
@@ -112,12 +115,13 @@ def analyze(
         return report
     l2 = lemma2(eigs, k1, k2, z_lo)
     paper_tau = paper_tau_max(eigs, topo.directed, k1, k2, z_hi)
-    um = exact_tau_max(eigs, k1, k2, z_lo, z_hi)
+    um = exact_tau_max(eigs, k1, k2, z_lo, z_hi, k3)
     if cfg.fleet.self_delay == "none" and topo.n >= 2:
         # The closed form is for eq. (14), where the own state is delayed too. With a
         # fresh own state the equation does not split per eigenvalue: the uniform
         # margin is the scale margin of "every delay = 1 s".
-        tau, zeta, w = delay_scale_margin(topo.with_delays(1.0), k1, k2, z_lo, z_hi, "none")
+        tau, zeta, w = delay_scale_margin(topo.with_delays(1.0), k1, k2, z_lo, z_hi, "none",
+                                          k3=k3)
         um = UniformMargin(tau, zeta, um.eigenvalue, w)
     report.update(
         k0=l2.k0,
@@ -133,7 +137,7 @@ def analyze(
         paper_verdict=bool(max(link_delays, default=0.0) < paper_tau),
     )
     if topo.n >= 2:
-        v = delay_verdict(topo, k1, k2, z_lo, z_hi, cfg.fleet.self_delay)
+        v = delay_verdict(topo, k1, k2, z_lo, z_hi, cfg.fleet.self_delay, k3=k3)
         report["ideal"] = {
             "model": "ideal",
             "stable": v.stable,

@@ -3,11 +3,14 @@
 The loop is stable when the monodromy ``Phi`` of one hyperperiod (``P`` ticks of
 ``T``) has every eigenvalue inside the unit circle, once the consensus subspace is set
 aside: a common translation is a fixed point of ``Phi`` (the formation's place is not
-fixed by consensus), and with ``matched`` own states a common constant velocity is one
-too, up to the translation it accumulates (a Jordan block at 1). The translation is
-quotiented out exactly (``Phi`` maps it to itself); the velocity mode is then the one
-eigenvalue at 1 left, and is dropped. ``spectral_radius`` is the largest modulus of the
-rest; the equivalent continuous rightmost root is ``ln(radius) / (P T)``.
+fixed by consensus), and with ``matched`` own states and no damping (``k3 = 0``) a
+common constant velocity is one too, up to the translation it accumulates (a Jordan
+block at 1). The translation is quotiented out exactly (``Phi`` maps it to itself); the
+velocity mode is then the one eigenvalue at 1 left, and is dropped. With ``k3 > 0`` the
+common velocity decays (the law's ``-k3 v_i``): its eigenvalue is no longer neutral and
+is kept, like every other, whatever its distance from 1 (:func:`velocity_neutral`).
+``spectral_radius`` is the largest modulus of the rest; the equivalent continuous
+rightmost root is ``ln(radius) / (P T)``.
 
 Delay-scale margin. A link's delay ``d`` enters only through which State the receiver
 finds at its tick (``m = floor((s d + phi_j - phi_i) / T) + 1``), so the spectrum is constant
@@ -61,6 +64,7 @@ __all__ = [
     "plants_of",
     "spectral_radius",
     "timing_draws",
+    "velocity_neutral",
     "with_timing",
 ]
 
@@ -111,10 +115,18 @@ def _sparse_eigs(phi: sp.csr_matrix, e: FloatArray, count: int) -> NDArray[np.co
     return vals
 
 
+def velocity_neutral(model: LoopModel) -> bool:
+    """Whether a common constant velocity is a fixed point of the loop up to the
+    translation it accumulates, so that its eigenvalue 1 is set aside with the
+    translation (module doc): ``matched`` own states and no damping."""
+    return model.self_delay == "matched" and model.k3 == 0.0
+
+
 def _radius(phi: FloatArray | sp.csr_matrix, e: FloatArray, matched: bool,
             span: float) -> LoopRadius:
     """The spectrum's verdict on a monodromy ``phi`` of ``span`` seconds with the common
-    translation ``e`` (module doc)."""
+    translation ``e`` (module doc); ``matched``: the common velocity is neutral
+    (:func:`velocity_neutral`), its eigenvalue at 1 is dropped."""
     if isinstance(phi, np.ndarray):
         eigs = np.linalg.eigvals(_quotient(phi, e))
     else:
@@ -173,14 +185,14 @@ def _certainly_stable(phis: FloatArray, e: FloatArray, matched: bool) -> NDArray
 def spectral_radius(model: LoopModel) -> LoopRadius:
     """The loop's spectral radius off the consensus subspace (module doc)."""
     phi, e = monodromy(model)
-    return _radius(phi, e, model.self_delay == "matched", model.hyperperiod * model.period_s)
+    return _radius(phi, e, velocity_neutral(model), model.hyperperiod * model.period_s)
 
 
 def loop_radius(loop: DelayScaledLoop, scale: float, zeta: float) -> LoopRadius:
     """:func:`spectral_radius` of ``loop`` at one delay scale and zeta."""
     phi, e = loop.monodromy(scale, zeta)
     m = loop.model
-    return _radius(phi, e, m.self_delay == "matched", m.hyperperiod * m.period_s)
+    return _radius(phi, e, velocity_neutral(m), m.hyperperiod * m.period_s)
 
 
 # --------------------------------------------------------------------------- timings
@@ -279,14 +291,18 @@ def delay_scale_margin(loop: DelayScaledLoop, zeta: float, s_max: float | None =
     radius of the last stable piece (one more spectrum)."""
     s_max = loop.s_max if s_max is None else min(s_max, loop.s_max)
     m = loop.model
-    matched = m.self_delay == "matched"
+    matched = velocity_neutral(m)
     span = m.hyperperiod * m.period_s
     points = _breakpoints(m.topology, m.timing.phases, loop.period_s, s_max)
+    # A breakpoint at the cap itself starts a piece of no length, whose probe a hair
+    # inside would lie past the cap (a delay times the cap falling on a tick).
+    points = points[points < s_max]
     starts = np.concatenate([[0.0], points])
     ends = np.concatenate([points, [s_max]])
     probes = np.where(np.arange(len(starts)) > 0,
                       starts + 1e-9 * np.maximum(1.0, ends - starts),
                       np.minimum(1e-6, 0.5 * ends))
+    probes = np.minimum(probes, s_max)
     last_probe: float | None = None
     batch = WALK_BATCH if loop.dense else 1
     for b0 in range(0, len(starts), batch):
@@ -294,15 +310,11 @@ def delay_scale_margin(loop: DelayScaledLoop, zeta: float, s_max: float | None =
         if loop.dense:
             phis, e = loop.monodromies(chunk, zeta)
             sure = _certainly_stable(phis, e, matched)
-    # A breakpoint at the cap itself starts a piece of no length, whose probe a hair
-    # inside would lie past the cap (a delay times the cap falling on a tick).
-    points = points[points < s_max]
         else:
             sure = np.zeros(len(chunk), dtype=bool)
         for k in range(len(chunk)):
             if not sure[k]:
                 if loop.dense:
-    probes = np.minimum(probes, s_max)
                     r = _radius(phis[k], e, matched, span)
                 else:
                     r = loop_radius(loop, float(chunk[k]), zeta)
@@ -357,16 +369,18 @@ def asbuilt_verdict(
     timing: TimingDraw | None = None,
     draws: int = 6,
     scale_cap: float = 20.0,
+    k3: float = 0.0,
 ) -> AsBuiltVerdict:
     """Worst over zeta in ``zeta_range`` and over the timing draws (``timing`` given:
-    that one alone) of the spectral radius at the configured delays and of the margin.
+    that one alone) of the spectral radius at the configured delays and of the margin;
+    ``k3``: the law's velocity damping (0: the paper's law).
 
     The margin walk of each draw stops at the least margin found so far: pieces past it
     cannot lower the worst case. It ends at ``scale_cap``: stable up to there, the margin
     is reported as ``scale_cap`` with ``capped`` (a lower bound)."""
     with one_blas_thread():
         return _asbuilt_verdict(topo, k1, k2, zeta_range, plants, self_delay, timing,
-                                draws, scale_cap)
+                                draws, scale_cap, k3)
 
 
 def _asbuilt_verdict(
@@ -379,6 +393,7 @@ def _asbuilt_verdict(
     timing: TimingDraw | None,
     draws: int,
     scale_cap: float,
+    k3: float,
 ) -> AsBuiltVerdict:
     T = plants[0].period_s
     candidates = [timing] if timing is not None else timing_draws(topo.n, T, draws)
@@ -392,7 +407,7 @@ def _asbuilt_verdict(
         loop = DelayScaledLoop(
             LoopModel(topo, k1, k2, zeta_range[0], pl, LoopTiming(draw.phases),
                       self_delay,  # type: ignore[arg-type]
-                      clock_error=ntp_clock_errors(topo)),
+                      clock_error=ntp_clock_errors(topo), k3=k3),
             s_max=max(1.0, scale_cap),
         )
         for zeta in _zetas(*zeta_range):
@@ -433,15 +448,15 @@ def _asbuilt_verdict(
 
 def config_verdict(cfg: FleetConfig, topo: Topology | None = None,
                    ideal_margin: float = math.inf) -> AsBuiltVerdict:
-    """The as-built verdict of a fleet file: its gains, zeta range, self delay and
-    ``[plant]``. Given the ideal model's margin, the walk over the delay scale ends a
+    """The as-built verdict of a fleet file: its gains (k3 included), zeta range, self
+    delay and ``[plant]``. Given the ideal model's margin, the walk over the delay scale ends a
     quarter past it: the loop as built only adds lag to it, and past the cap the margin
     is a lower bound."""
     topo = topo or Topology.from_config(cfg)
     cap = min(SCALE_CAP, 1.25 * ideal_margin + 0.5) if math.isfinite(ideal_margin) else 20.0
     return asbuilt_verdict(
         topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
-        plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap,
+        plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap, k3=cfg.gains.k3,
     )
 
 

@@ -7,6 +7,13 @@ from the fleet's mean velocity. A run converged when, averaged over its last sec
 the error is under :data:`FORMATION_TOL_M` and the spread under :data:`VELOCITY_TOL_MPS`
 (the issue's 5 cm and 2 cm/s); it converged at the first time after which both stay
 under those bounds to the end.
+
+The formation's place: its centre is the robots' mean position. It formed up at the
+first time both bounds hold (it may leave them again: that is not undone here). The
+centre's drift is the distance it moved over the last :data:`DRIFT_WINDOW_S` of the run
+divided by that time; its travel the farthest it got, after forming up, from where it
+was then. Consensus alone leaves a common velocity free (the drift); the law's ``[gains]
+k3`` damps it (:mod:`fleet.control.controller`).
 """
 
 from __future__ import annotations
@@ -23,10 +30,12 @@ from numpy.typing import NDArray
 from fleet.config import FleetConfig, config_from_dict
 
 __all__ = [
+    "DRIFT_WINDOW_S",
     "FORMATION_TOL_M",
     "VELOCITY_TOL_MPS",
     "FormationSummary",
     "Trajectories",
+    "centre_motion",
     "formation_error",
     "read_truth",
     "ring_config",
@@ -39,6 +48,7 @@ FloatArray = NDArray[np.float64]
 FORMATION_TOL_M = 0.05
 VELOCITY_TOL_MPS = 0.02
 FINAL_WINDOW_S = 1.0
+DRIFT_WINDOW_S = 20.0  # the centre's drift is judged over the run's last 20 s
 MOVED_M = 0.005  # a robot "has started" once it is this far from its start
 
 
@@ -108,6 +118,31 @@ class FormationSummary:
     time_to_converge_s: float | None  # from the first motion
     initial_error_m: float | None
     started_at: float | None  # wall-clock s of the first motion
+    centre_drift_mps: float | None = None  # over the last DRIFT_WINDOW_S (module doc)
+    centre_travel_m: float | None = None  # after forming up (None: it never formed up)
+    formed_at: float | None = None  # wall-clock s when it first formed up
+
+
+def centre_motion(
+    traj: Trajectories, formed: NDArray[np.bool_], window_s: float = DRIFT_WINDOW_S
+) -> tuple[float | None, float | None, float | None]:
+    """``(drift m/s, travel m, formed-up time)`` of the formation's centre (module doc);
+    ``formed`` marks the samples where the formation is within both bounds. The drift is
+    None with fewer than two samples, the travel and time None if it never formed up."""
+    if len(traj) < 2:
+        return None, None, None
+    c = traj.pos.mean(axis=1)
+    t = traj.t
+    k0 = int(np.searchsorted(t, t[-1] - window_s))
+    k0 = min(k0, len(traj) - 2)
+    span = float(t[-1] - t[k0])
+    drift = float(np.linalg.norm(c[-1] - c[k0])) / span if span > 0 else None
+    hits = np.flatnonzero(formed)
+    if hits.size == 0:
+        return drift, None, None
+    k = int(hits[0])
+    travel = float(np.linalg.norm(c[k:] - c[k], axis=1).max())
+    return drift, travel, float(t[k])
 
 
 def summarize(traj: Trajectories, offsets: FloatArray) -> FormationSummary:
@@ -126,8 +161,10 @@ def summarize(traj: Trajectories, offsets: FloatArray) -> FormationSummary:
         first_ok = 0 if bad.size == 0 else int(bad[-1]) + 1
         if first_ok < len(traj):
             t_conv = max(0.0, float(traj.t[first_ok]) - start)
+    drift, travel, formed_at = centre_motion(
+        traj, (err < FORMATION_TOL_M) & (spread < VELOCITY_TOL_MPS))
     return FormationSummary(
-        converged, e_final, s_final, t_conv, float(err[0]), start
+        converged, e_final, s_final, t_conv, float(err[0]), start, drift, travel, formed_at
     )
 
 
@@ -230,7 +267,7 @@ def ring_config(
     ]
     data = {
         "fleet": {"name": name, "rate_hz": rate_hz},
-        "gains": {"k1": 1.0, "k2": 1.4},
+        "gains": {"k1": 1.0, "k2": 1.4},  # k3: the default
         "robots": robots,
         "links": links,
     }

@@ -13,6 +13,12 @@ the configured delays under three constraints:
   states, at ``zeta = noise_bound``, at most ``max_speed`` (the CLI's default: the
   agents' own ``[safety] max_speed``).
 
+The law's velocity damping ``[gains] k3`` is not searched: every candidate keeps the
+configured one (it is a choice about the formation's place, not about the margin), and
+every margin, decay rate and simulated transient here includes it. The decay rate is
+the disagreement's (the reduced system's rightmost root): the common velocity's own
+root ``-k3`` is the same for every candidate.
+
 The search is a log grid around the configured gains. On the loop as built
 (``plant="as_built"``, :mod:`fleet.analysis.asbuilt`) the grid is first ranked by the
 continuous model's exact margin, which takes milliseconds, and the best ``SHORTLIST``
@@ -72,14 +78,15 @@ class Suggestion:
 def _decay(topo: Topology, cfg: FleetConfig, k1: float, k2: float) -> float:
     worst = math.inf
     for zeta in {cfg.fleet.noise_floor, cfg.fleet.noise_bound}:
-        r = char_system(topo, k1, k2, zeta, cfg.fleet.self_delay).rightmost().real
+        r = char_system(topo, k1, k2, zeta, cfg.fleet.self_delay, k3=cfg.gains.k3).rightmost().real
         worst = min(worst, -r)
     return worst
 
 
 def evaluate(topo: Topology, cfg: FleetConfig, k1: float, k2: float) -> Candidate:
     margin, _, _ = delay_scale_margin(
-        topo, k1, k2, cfg.fleet.noise_floor, cfg.fleet.noise_bound, cfg.fleet.self_delay
+        topo, k1, k2, cfg.fleet.noise_floor, cfg.fleet.noise_bound, cfg.fleet.self_delay,
+        k3=cfg.gains.k3,
     )
     return Candidate(k1, k2, margin, _decay(topo, cfg, k1, k2))
 
@@ -131,7 +138,8 @@ def suggest_gains(
             if decay < min_decay * (1 - 1e-9):
                 continue
             margin, _, _ = delay_scale_margin(
-                topo, float(k1), float(k2), z_lo, cfg.fleet.noise_bound, cfg.fleet.self_delay
+                topo, float(k1), float(k2), z_lo, cfg.fleet.noise_bound, cfg.fleet.self_delay,
+                k3=cfg.gains.k3,
             )
             ranked.append(Candidate(float(k1), float(k2), margin, decay))
     ranked.sort(key=_rank)

@@ -14,6 +14,7 @@ limit acts, so one axis is analysed):
   the State's age at use is ``a_ij = phi_i - phi_j + m_ij T`` (above ``d_ij``, at most
   ``d_ij + T``); ``matched`` reads its own state at the State's stamp from its history
   of estimates (the controller's cubic Hermite interpolant), ``none`` its current one;
+  the damping ``-k3 v_i`` reads its own estimate at the tick (no delay, no zeta);
 * the velocity command integrated, ``c_k = c_{k-1} + T u_k``, held until the next tick;
 * the wheels following the command after a dead time ``theta`` with a first-order lag
   ``tau`` (``tau = 0``: at once), integrated exactly between ticks.
@@ -26,9 +27,10 @@ State published earlier in the same period (``m = 0``: the sender ticks first an
 link is quicker than the gap) is the sender's estimate at this step, read as the
 runtime would. :func:`monodromy` returns ``Phi = M_{P-1} ... M_0``; the loop is stable
 when every eigenvalue of ``Phi`` off the consensus subspace lies inside the unit circle
-(:mod:`fleet.analysis.asbuilt`). The delays and zeta enter ``M`` only through the law,
-so :class:`DelayScaledLoop` assembles the steps once and adds the law of each delay
-scale and zeta to them: that is what makes the margin's walk over the scales cheap.
+(:mod:`fleet.analysis.asbuilt`; with ``k3 > 0`` that subspace is the translation
+only). The delays and zeta enter ``M`` only through the law, so
+:class:`DelayScaledLoop` assembles the steps once and adds the law of each delay scale
+and zeta to them: that is what makes the margin's walk over the scales cheap.
 
 Left out: the speed and acceleration limits and the guards (they bound an unstable fleet,
 they do not stabilise a linear one), the noise (zeta enters as the constant gain of the
@@ -134,6 +136,7 @@ class LoopModel:
     # be, once moved onto i's clock by the clock sync (None: no error; see
     # ntp_clock_errors for what the agents' NTP-style sync makes of asymmetric links)
     clock_error: FloatArray | None = None
+    k3: float = 0.0  # the absolute velocity damping: -k3 times the own estimate's velocity
 
     @property
     def period_s(self) -> float:
@@ -716,7 +719,9 @@ class DelayScaledLoop:
 
     def _operands(self, timing: LinkTiming, zeta: float) -> _Reads:
         """The law at each scale of ``timing`` as weighted reads,
-        ``u_i = -zeta sum_j a_ij (k1 (x_i - x_j) + k2 (v_i - v_j))``."""
+        ``u_i = -zeta sum_j a_ij (k1 (x_i - x_j) + k2 (v_i - v_j)) - k3 v_i``: per link
+        the neighbour's State and the own state (history or current), then per robot
+        the damping on its own estimate at this tick."""
         m, T = self.model, self.period_s
         shape = timing.back.shape
         c = np.broadcast_to(-zeta * self._a, shape)
@@ -748,6 +753,17 @@ class DelayScaledLoop:
             which += [zero, one]
             weight += [m.k1 * c, m.k2 * c]
         piece = np.broadcast_to(np.arange(shape[0]).reshape(-1, 1), shape)
+        pieces = [piece] * len(recv)
+        if m.k3:
+            # -k3 v_i: robot i's own velocity estimate of this tick (back 0), one read per
+            # robot and scale, whatever the links
+            own = np.broadcast_to(np.arange(self.n, dtype=np.int64), (shape[0], self.n))
+            recv.append(own)
+            robot.append(own)
+            back.append(np.zeros_like(own))
+            which.append(np.ones_like(own))
+            weight.append(np.full(own.shape, -m.k3))
+            pieces.append(np.broadcast_to(np.arange(shape[0]).reshape(-1, 1), own.shape))
         w = np.concatenate([x.ravel() for x in weight])
         used = w != 0.0
 
@@ -755,7 +771,7 @@ class DelayScaledLoop:
             out: NDArray[np.int64] = np.concatenate([x.ravel() for x in parts])[used]
             return out
 
-        return _Reads(shape[0], flat([piece] * len(recv)), flat(recv), flat(robot),
+        return _Reads(shape[0], flat(pieces), flat(recv), flat(robot),
                       flat(back), flat(which), w[used])
 
     def _law(self, r: _Reads) -> tuple[FloatArray | sp.csr_matrix, FloatArray]:

@@ -3,16 +3,25 @@
 Per axis the fleet is ``x_i' = v_i``, ``v_i' = u_i`` with (DESIGN.md, the sign of
 ``Psi = I(x)A - L(x)B``; the paper's eq. 5 prints the opposite, destabilising sign)::
 
-    matched:  u_i = -zeta sum_j a_ij [k1 (x_i - x_j) + k2 (v_i - v_j)](t - tau_ij)
-    none:     u_i = -zeta sum_j a_ij [k1 (x_i(t) - x_j(t - tau_ij)) + k2 (...)]
+    matched:  u_i = -zeta sum_j a_ij [k1 (x_i - x_j) + k2 (v_i - v_j)](t - tau_ij) - k3 v_i(t)
+    none:     u_i = -zeta sum_j a_ij [k1 (x_i(t) - x_j(t - tau_ij)) + k2 (...)] - k3 v_i(t)
 
-Both have the characteristic matrix
+(``k3``: the absolute velocity damping of :mod:`fleet.control.controller`, own state,
+undelayed, not scaled by zeta; 0 is the paper's law). Both have the characteristic matrix
 
-    T(s) = s^2 I + (k1 + k2 s) (G0 + sum_d G_d exp(-s tau_d))
+    T(s) = (s^2 + k3 s) I + (k1 + k2 s) (G0 + sum_d G_d exp(-s tau_d))
 
 on the disagreement space: ``matched`` (reduced by the consensus direction, see
-``_reduced``): ``G_d = zeta Q^T L_d Q``; ``none``: ``G0 = zeta D``, ``G_d = -zeta A_d``
+``char_system``): ``G_d = zeta Q^T L_d Q``; ``none``: ``G0 = zeta D``, ``G_d = -zeta A_d``
 (the translation ``x = c 1`` stays a root at s = 0 and is excluded).
+
+What is neutral. The translation of positions always is (consensus does not fix the
+formation's place). With ``k3 = 0`` a common velocity is too (``matched``: a double
+root at 0, the consensus direction). With ``k3 > 0`` it is not: the full ``matched``
+system is block triangular over ``1`` and ``1-perp``, so its roots are those of the
+reduced ``T`` and those of ``s^2 + k3 s``; the root ``-k3`` (the common velocity's
+decay) is a root of the fleet like any other, and the verdicts count it
+(:func:`delay_verdict`); only the translation's 0 is set aside.
 
 What the paper gets right and wrong is in docs/paper-reproduction.md. In short:
 
@@ -22,7 +31,11 @@ What the paper gets right and wrong is in docs/paper-reproduction.md. In short:
   |lam|^2), every crossing is destabilising, so the exact margin of one eigenvalue is
   ``(atan(k2 w / k1) - |arg lam|) / w``, or 0 when that is not positive (unstable at
   zero delay). Over an interval of zeta the margin is quasi-concave in w, so the
-  worst zeta is an end point.
+  worst zeta is an end point. With ``k3 > 0``: ``s^2 + k3 s + zeta lam (k1 + k2 s)
+  e^{-s tau}``, crossing at ``w^2 (w^2 + k3^2) = zeta^2 |lam|^2 (k1^2 + k2^2 w^2)``
+  (still one frequency, still destabilising), margin ``(atan(k2 w / k1) + atan(k3 / w)
+  - |arg lam|) / w`` (the damping's phase lead); zero-delay stability is checked on the
+  quadratic itself and the zeta interval is sampled (:func:`exact_tau_max`).
 * Lemma 2's constant is ``k0 = min |lam|^2 Re(lam) / Im(lam)^2`` and the bound is
   ``k1 < zeta k0 k2^2``: the paper prints Im(lam) unsquared and drops zeta.
 * Several different delays on a digraph are *not* covered by Theorem 2; here they
@@ -58,24 +71,37 @@ COMPLEX_TOL = 1e-9
 # --------------------------------------------------------------------------- uniform
 
 
-def crossing_frequency(gain_modulus: float, k1: float, k2: float) -> float:
-    """The w > 0 with ``w^4 = c^2 (k1^2 + k2^2 w^2)`` where ``c = zeta |lam|``."""
+def crossing_frequency(gain_modulus: float, k1: float, k2: float, k3: float = 0.0) -> float:
+    """The w > 0 with ``w^2 (w^2 + k3^2) = c^2 (k1^2 + k2^2 w^2)`` where ``c = zeta |lam|``."""
     c = gain_modulus
-    b = c * c * k2 * k2
+    b = c * c * k2 * k2 - k3 * k3
     return math.sqrt((b + math.sqrt(b * b + 4.0 * c * c * k1 * k1)) / 2.0)
 
 
-def eigen_delay_margin(lam: complex, zeta: float, k1: float, k2: float) -> float:
-    """Exact largest uniform delay keeping ``s^2 + zeta lam (k1 + k2 s) e^{-s tau}`` stable.
+def eigen_delay_margin(lam: complex, zeta: float, k1: float, k2: float,
+                       k3: float = 0.0) -> float:
+    """Exact largest uniform delay keeping ``s^2 + k3 s + zeta lam (k1 + k2 s) e^{-s tau}``
+    stable.
 
     0 when the root set is not in the open left half-plane already at zero delay
     (Lemma 2 violated, or Re lam <= 0).
     """
     if lam.real <= 0.0:
         return 0.0
-    w = crossing_frequency(zeta * abs(lam), k1, k2)
-    phase = math.atan2(k2 * w, k1) - abs(math.atan2(lam.imag, lam.real))
-    return max(0.0, phase / w)
+    w = crossing_frequency(zeta * abs(lam), k1, k2, k3)
+    arg = abs(math.atan2(lam.imag, lam.real))
+    phase = math.atan2(k2 * w, k1) - arg
+    if k3 == 0.0:
+        return max(0.0, phase / w)
+    # With the damping's phase lead the phase may pass pi/2, so "positive phase" no
+    # longer says "stable at zero delay": ask the quadratic, then take the first
+    # crossing of either sign of arg lam.
+    lead = math.atan2(k3, w)
+    c = zeta * lam
+    if float(np.roots([1.0, k3 + c * k2, c * k1]).real.max()) >= 0.0:
+        return 0.0
+    first = min((phase + lead) % (2.0 * math.pi), (phase + lead + 2.0 * arg) % (2.0 * math.pi))
+    return first / w
 
 
 def nonzero_eigenvalues(eigs: ComplexArray) -> ComplexArray:
@@ -155,23 +181,44 @@ class UniformMargin:
     frequency: float  # crossing frequency w (rad/s) of the critical mode
 
 
+# zetas sampled for the uniform margin with k3 > 0, before the golden-section polish
+_K3_ZETA_SAMPLES = 33
+
+
 def exact_tau_max(
-    eigs: ComplexArray, k1: float, k2: float, zeta_min: float, zeta_max: float
+    eigs: ComplexArray, k1: float, k2: float, zeta_min: float, zeta_max: float,
+    k3: float = 0.0,
 ) -> UniformMargin:
     lam = nonzero_eigenvalues(eigs)
     if lam.size == 0:
         return UniformMargin(math.inf, zeta_max, 0j, 0.0)
-    best: UniformMargin | None = None
-    # tau(w) = (atan(a w) - phi) / w is quasi-concave in w and w grows with zeta, so
-    # the worst zeta of a closed interval is one of its two ends.
-    for zeta in {zeta_min, zeta_max}:
+
+    def at(zeta: float) -> UniformMargin:
+        out: UniformMargin | None = None
         for x in lam:
             lam_c = complex(x)
-            tau = eigen_delay_margin(lam_c, zeta, k1, k2)
-            if best is None or tau < best.tau:
-                w = crossing_frequency(zeta * abs(lam_c), k1, k2)
-                best = UniformMargin(tau, zeta, lam_c, w)
-    assert best is not None
+            tau = eigen_delay_margin(lam_c, zeta, k1, k2, k3)
+            if out is None or tau < out.tau:
+                w = crossing_frequency(zeta * abs(lam_c), k1, k2, k3)
+                out = UniformMargin(tau, zeta, lam_c, w)
+        assert out is not None
+        return out
+
+    # tau(w) = (atan(a w) - phi) / w is quasi-concave in w and w grows with zeta, so
+    # the worst zeta of a closed interval is one of its two ends. The damping's
+    # atan(k3 / w) falls with w and that argument no longer holds: sample, then polish.
+    if k3 == 0.0:
+        zetas = list({zeta_min, zeta_max})
+    else:
+        zetas = [float(z) for z in np.linspace(zeta_min, zeta_max, _K3_ZETA_SAMPLES)]
+    found = [at(z) for z in zetas]
+    k = min(range(len(found)), key=lambda i: found[i].tau)
+    best = found[k]
+    if k3 != 0.0 and 0 < k < len(zetas) - 1:
+        z = _golden_min(lambda zz: at(zz).tau, zetas[k - 1], zetas[k + 1], iters=40)
+        polished = at(z)
+        if polished.tau < best.tau:
+            best = polished
     return best
 
 
@@ -183,7 +230,7 @@ _EXP_LIMIT = 700.0  # exp(x) overflows a double from x ~ 709.8
 
 @dataclass(frozen=True)
 class CharSystem:
-    """``T(s) = s^2 I + (k1 + k2 s)(G0 + sum_d G_d e^{-s tau_d})`` of size m."""
+    """``T(s) = (s^2 + k3 s) I + (k1 + k2 s)(G0 + sum_d G_d e^{-s tau_d})`` of size m."""
 
     k1: float
     k2: float
@@ -193,6 +240,7 @@ class CharSystem:
     # Roots that are there by construction and say nothing about stability
     # (the translation mode of the "none" model at s = 0).
     structural_zeros: int = 0
+    k3: float = 0.0  # the absolute velocity damping (own velocity, undelayed)
 
     @property
     def m(self) -> int:
@@ -205,14 +253,15 @@ class CharSystem:
         return k
 
     def matrix(self, s: complex) -> NDArray[np.complex128]:
-        return s * s * np.eye(self.m) + (self.k1 + self.k2 * s) * self.k_of(s)
+        return (s * s + self.k3 * s) * np.eye(self.m) + (self.k1 + self.k2 * s) * self.k_of(s)
 
     def derivative(self, s: complex) -> NDArray[np.complex128]:
         dk = np.zeros((self.m, self.m), dtype=np.complex128)
         for tau, g in zip(self.taus, self.gs, strict=True):
             dk = dk - tau * g * np.exp(-s * tau)
         return np.asarray(
-            2.0 * s * np.eye(self.m) + self.k2 * self.k_of(s) + (self.k1 + self.k2 * s) * dk,
+            (2.0 * s + self.k3) * np.eye(self.m) + self.k2 * self.k_of(s)
+            + (self.k1 + self.k2 * s) * dk,
             dtype=np.complex128,
         )
 
@@ -220,7 +269,8 @@ class CharSystem:
         """Every root with Re s >= 0 has ``|s| <= radius`` (from ``|s|^2 <= S |k1 + k2 s|``).
 
         ``S = || |G0| + sum |G_d| ||_2`` (entrywise moduli) bounds ``||K(s)||_2`` on the
-        closed right half-plane, where every ``|exp(-s tau)| <= 1``.
+        closed right half-plane, where every ``|exp(-s tau)| <= 1``; there too
+        ``|s^2 + k3 s| >= |s|^2`` (k3 >= 0), so the damping changes nothing.
         """
         big_s = float(np.linalg.norm(np.abs(self.g0) + sum(np.abs(g) for g in self.gs), 2))
         b = big_s * self.k2
@@ -254,7 +304,7 @@ class CharSystem:
         k = self.g0 + sum(self.gs, np.zeros_like(self.g0))
         m = self.m
         top = np.hstack([np.zeros((m, m)), np.eye(m)])
-        bottom = np.hstack([-self.k1 * k, -self.k2 * k])
+        bottom = np.hstack([-self.k1 * k, -self.k2 * k - self.k3 * np.eye(m)])
         return np.asarray(np.linalg.eigvals(np.vstack([top, bottom])), dtype=np.complex128)
 
     def generator_roots(self, nodes: int | None = None) -> ComplexArray:
@@ -287,6 +337,8 @@ class CharSystem:
         c = np.hstack([self.k1 * eye, self.k2 * eye])  # y = C z
         big[:m, m : 2 * m] = eye
         big[m : 2 * m, : 2 * m] = -(zero_delay + h[0]) @ c
+        if self.k3:
+            big[m : 2 * m, m : 2 * m] -= self.k3 * eye  # the own velocity, undelayed
         for j in range(1, n + 1):
             big[m : 2 * m, 2 * m + (j - 1) * m : 2 * m + j * m] = -h[j]
         for k in range(1, n + 1):
@@ -404,8 +456,11 @@ def char_system(
     zeta: float,
     self_delay: SelfDelay = "matched",
     scale: float = 1.0,
+    k3: float = 0.0,
 ) -> CharSystem:
-    """The characteristic matrix of the disagreement dynamics for these delays."""
+    """The characteristic matrix of the disagreement dynamics for these delays (with
+    ``k3 > 0``, ``matched``: the common velocity's root ``-k3`` is not in it, see the
+    module doc and :func:`common_velocity_root`)."""
     classes = topo.delay_classes(scale)
     n = topo.n
     if self_delay == "matched":
@@ -422,7 +477,7 @@ def char_system(
             else:
                 taus.append(c.delay)
                 gs.append(g)
-        return CharSystem(k1, k2, g0, tuple(taus), tuple(gs))
+        return CharSystem(k1, k2, g0, tuple(taus), tuple(gs), k3=k3)
     if self_delay == "none":
         g0 = zeta * np.diag(topo.in_degrees)
         taus = []
@@ -433,8 +488,18 @@ def char_system(
             else:
                 taus.append(c.delay)
                 gs.append(-zeta * c.adjacency)
-        return CharSystem(k1, k2, g0, tuple(taus), tuple(gs), structural_zeros=1)
+        return CharSystem(k1, k2, g0, tuple(taus), tuple(gs), structural_zeros=1, k3=k3)
     raise AnalysisError(f"self_delay must be 'matched' or 'none', not {self_delay!r}")
+
+
+def common_velocity_root(self_delay: SelfDelay, k3: float) -> float | None:
+    """The root the reduced ``matched`` system leaves out and that is not neutral: the
+    common velocity's decay ``-k3`` (module doc). None when there is none to add: k3 = 0
+    (a common velocity is neutral, like the translation), or ``none``, whose
+    characteristic matrix is the whole fleet's and has that mode in it already."""
+    if self_delay == "matched" and k3 > 0.0:
+        return -k3
+    return None
 
 
 @dataclass(frozen=True)
@@ -495,12 +560,14 @@ class _Ray:
         zeta: float,
         mode: SelfDelay,
         cache: dict[tuple[float, float], list[complex]] | None = None,
+        k3: float = 0.0,
     ):
         self.topo, self.k1, self.k2, self.zeta, self.mode = topo, k1, k2, zeta, mode
+        self.k3 = k3
         self.spectra = 0  # full collocation spectra computed (the expensive step)
         # Leading roots by (zeta, scale), shared with the verdict at scale 1.
         self.cache = cache if cache is not None else {}
-        self.base = char_system(topo, k1, k2, zeta, mode)
+        self.base = char_system(topo, k1, k2, zeta, mode, k3=k3)
 
     def system(self, s: float) -> CharSystem:
         b = self.base
@@ -619,7 +686,7 @@ class _Ray:
     def first_instability(self) -> tuple[float, float]:
         """(s*, crossing frequency): the first scale along the ray that is not stable."""
         # At zero delay "none" and "matched" are the same system (matched is reduced).
-        r0 = char_system(self.topo, self.k1, self.k2, self.zeta, "matched", 0.0)
+        r0 = char_system(self.topo, self.k1, self.k2, self.zeta, "matched", 0.0, self.k3)
         zero = r0.zero_delay_roots()
         if zero.size and float(zero.real.max()) >= 0.0:
             return 0.0, 0.0
@@ -690,17 +757,19 @@ def delay_scale_margin(
     self_delay: SelfDelay = "matched",
     zeta_count: int = 3,
     cache: dict[tuple[float, float], list[complex]] | None = None,
+    k3: float = 0.0,
 ) -> tuple[float, float, float]:
     """First s > 0 at which the delays times s lose stability, worst over zeta.
 
     Returns (s, zeta, crossing frequency). s = 0 when unstable at zero delay;
-    ``math.inf`` when still stable at ``SCALE_CAP`` times the delays.
+    ``math.inf`` when still stable at ``SCALE_CAP`` times the delays. (The common
+    velocity's root ``-k3`` does not depend on the delays: it never crosses.)
     """
     if cache is None:
         cache = {}
     results: list[tuple[float, float, float, complex]] = []
     for zeta in _zeta_samples(zeta_min, zeta_max, zeta_count):
-        s, w = _Ray(topo, k1, k2, zeta, self_delay, cache).first_instability()
+        s, w = _Ray(topo, k1, k2, zeta, self_delay, cache, k3).first_instability()
         results.append((s, zeta, w, complex(0.0, w)))
     best = min(results, key=lambda r: r[0])
     if len(results) > 1 and math.isfinite(best[0]) and best[0] > 0:
@@ -712,7 +781,7 @@ def delay_scale_margin(
         last: list[tuple[float, complex]] = [(best[0], best[3])]
 
         def s_of(z: float) -> float:
-            ray = _Ray(topo, k1, k2, z, self_delay)
+            ray = _Ray(topo, k1, k2, z, self_delay, k3=k3)
             found = ray.crossing_near(*last[-1])
             if found is None:
                 return math.inf
@@ -723,7 +792,7 @@ def delay_scale_margin(
         s_best = s_of(z_best)
         if s_best < best[0]:
             # Confirm with one spectrum that nothing crosses earlier at that zeta.
-            ray = _Ray(topo, k1, k2, z_best, self_delay)
+            ray = _Ray(topo, k1, k2, z_best, self_delay, k3=k3)
             if ray.leading(s_best * (1.0 - 1e-7))[0].real < 0.0:
                 best = (s_best, z_best, abs(last[-1][1].imag), last[-1][1])
             else:
@@ -741,8 +810,13 @@ def delay_verdict(
     zeta_max: float,
     self_delay: SelfDelay = "matched",
     zeta_count: int | None = None,
+    k3: float = 0.0,
 ) -> DelayVerdict:
-    """Exact verdict for the topology's per-link delays, worst over [zeta_min, zeta_max]."""
+    """Exact verdict for the topology's per-link delays, worst over [zeta_min, zeta_max].
+
+    The rightmost root is the fleet's off the neutral subspace (module doc): with
+    ``k3 > 0`` and ``matched`` the common velocity's ``-k3`` counts beside the
+    disagreement's roots."""
     if not topo.has_spanning_tree():
         raise AnalysisError("the graph has no spanning tree: the fleet cannot reach consensus")
     if topo.n < 2:
@@ -752,7 +826,7 @@ def delay_verdict(
     samples: list[tuple[float, Root]] = []
     cache: dict[tuple[float, float], list[complex]] = {}
     for zeta in _zeta_samples(zeta_min, zeta_max, zeta_count):
-        lead = _Ray(topo, k1, k2, zeta, self_delay, cache).leading(1.0)
+        lead = _Ray(topo, k1, k2, zeta, self_delay, cache, k3).leading(1.0)
         top = lead[0] if lead else complex(-math.inf, 0.0)
         samples.append((zeta, Root(top.real, top.imag)))
     zeta_w, root_w = max(samples, key=lambda p: p[1].real)
@@ -765,18 +839,25 @@ def delay_verdict(
         last = {"s": root_w.value}
 
         def minus_real(z: float) -> float:
-            s, ok = char_system(topo, k1, k2, z, self_delay).newton(last["s"])
+            s, ok = char_system(topo, k1, k2, z, self_delay, k3=k3).newton(last["s"])
             if not ok or abs(s - root_w.value) > 0.5:
                 return -root_w.real
             last["s"] = s
             return -s.real
 
         z_best = _golden_min(minus_real, lo, hi, iters=25)
-        s_best, ok = char_system(topo, k1, k2, z_best, self_delay).newton(root_w.value)
+        s_best, ok = char_system(topo, k1, k2, z_best, self_delay, k3=k3).newton(root_w.value)
         if ok and s_best.real > root_w.real and abs(s_best - root_w.value) < 0.5:
             zeta_w, root_w = z_best, Root(s_best.real, abs(s_best.imag))
+    common = common_velocity_root(self_delay, k3)
+    if common is not None:
+        # the common velocity's root, the same at every zeta, where it is the rightmost
+        samples = [(z, r if r.real >= common else Root(common, 0.0)) for z, r in samples]
+        if common > root_w.real:
+            root_w = Root(common, 0.0)
     margin, margin_zeta, freq = delay_scale_margin(
-        topo, k1, k2, zeta_min, zeta_max, self_delay, zeta_count=min(zeta_count, 3), cache=cache
+        topo, k1, k2, zeta_min, zeta_max, self_delay, zeta_count=min(zeta_count, 3), cache=cache,
+        k3=k3,
     )
     return DelayVerdict(
         stable=bool(root_w.real < 0.0),

@@ -4,7 +4,7 @@ A ``fleet.toml`` has one required part, the robots, and optional sections::
 
     [fleet]                 name, key-expression prefix, controller rate, noise range,
                             self_delay = "matched" | "none"
-    [gains]                 k1, k2 of the consensus law
+    [gains]                 k1, k2 of the consensus law, k3 its velocity damping
     [[robots]]              one table per robot: id, formation offset, start state,
                             motor and uwb devices ("sim" = the emulator)
     [[links]]               one table per directed link: from, to, weight, delay (s),
@@ -132,6 +132,7 @@ State is stale (``neighbour_stale_s``, 0.5 s) between any two steps, and a rate 
 1e-300 Hz overflowed the analysis and the sampled simulation (a period of 1e300 s)."""
 
 Gain = Annotated[Number, Field(gt=0, le=GAIN_MAX)]
+Damping = Annotated[Number, Field(ge=0, le=GAIN_MAX)]
 Coord = Annotated[Number, Field(ge=-COORD_MAX_M, le=COORD_MAX_M)]
 Speed = Annotated[Number, Field(ge=-START_SPEED_MAX, le=START_SPEED_MAX)]
 Point2 = Annotated[tuple[Coord, Coord], BeforeValidator(_vector_check(2, "[x, y]"))]
@@ -231,14 +232,23 @@ class FleetSection(BaseModel):
         return self.prefix if self.prefix is not None else f"fleet/{self.name}"
 
 
+K3_DEFAULT: Final = 1.0
+"""``[gains] k3``'s default (1/s): the formation stays where it formed
+(:mod:`fleet.control.controller`; docs/analysis.md, "Holding the place")."""
+
+
 class Gains(BaseModel):
     """``[gains]``: the consensus law's position gain k1 (1/s²) and velocity gain k2
-    (1/s), each in (0, 1000] (:data:`GAIN_MAX`)."""
+    (1/s), each in (0, 1000] (:data:`GAIN_MAX`), and the absolute velocity damping k3
+    (1/s) in [0, 1000]: ``u_i`` gets ``-k3 v_i``, the robot's own estimated velocity, so
+    that the common velocity the consensus leaves free decays and the formation holds
+    its place. ``k3 = 0`` is the paper's law."""
 
     model_config = _MODEL_CONFIG
 
     k1: Gain = 1.0
     k2: Gain = 1.4
+    k3: Damping = K3_DEFAULT
 
 
 class _SearchGains(BaseModel):
@@ -752,14 +762,16 @@ class FleetConfig(BaseModel):
         return tuple(out)
 
     def with_gains(self, k1: float, k2: float) -> FleetConfig:
-        """This config with other gains; gains that are not finite and positive raise
-        :class:`ConfigError`. Gains above a file's :data:`GAIN_MAX` are let through:
+        """This config with other gains k1, k2 (k3 kept); gains that are not finite and
+        positive raise :class:`ConfigError`. Gains above a file's :data:`GAIN_MAX` are let through:
         the gain search (:mod:`fleet.analysis.gain_design`) steps up to 4x around the
         configured gains, and a step past the ceiling is a candidate it judges, not a
         file a user wrote."""
         data = {"k1": float(k1), "k2": float(k2)}
         validate(_SearchGains, data, "with_gains", ("gains",))
-        return self.model_copy(update={"gains": Gains.model_construct(None, **data)})
+        # the damping k3 is not searched: it stays as configured
+        gains = Gains.model_construct(None, **data, k3=self.gains.k3)
+        return self.model_copy(update={"gains": gains})
 
     def scaled_delays(self, s: float) -> FleetConfig:
         """This config with every link delay multiplied by ``s`` (finite, >= 0)."""

@@ -10,7 +10,8 @@ from the robot's :class:`~fleet.control.robot_view.RobotView`, turns it into a
                robot's clock, the other robots' predicted positions, the hold reason
         |
         |  hold (or no estimate): the controller re-seeded, wheels at zero
-        |  else: consensus law + limits (fleet.control.controller) -> v_cmd
+        |  else: consensus law, its k3 damping + limits (fleet.control.controller)
+        |        -> v_cmd
         |        -> guard (fleet.control.safety: geofence, separation, keep-right slide)
         |        -> heading hold -> inverse kinematics -> wheel-speed limit
         v
@@ -169,8 +170,9 @@ class ControlCore:
             # The command actually sent is the controller's state from here on (else it
             # winds up against the wall or the other robot and the robots chatter in a
             # jam). The price: what the guard takes away or adds (its keep-right slide)
-            # changes the fleet's total momentum, which the law conserves on a symmetric
-            # graph, so a fleet that had to dodge can end up drifting slowly.
+            # changes the fleet's total momentum, which the consensus part conserves on a
+            # symmetric graph, so a fleet that had to dodge would end up drifting slowly;
+            # the law's k3 term ([gains] k3) damps that drift away.
             self.controller.v_cmd = guarded.v.copy()
         omega = max(-MAX_OMEGA, min(MAX_OMEGA, -K_HEADING * inp.heading))
         gv0, gv1 = _pair(guarded.v)

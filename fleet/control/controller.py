@@ -4,6 +4,7 @@ Per control period, for robot i and both axes at once (x and y are independent
 one-dimensional second-order systems; every quantity below is a 2-vector)::
 
     u_i = -zeta * sum_j a_ij [ k1 (x_i(t_j) - x_j - (F_i - F_j)) + k2 (v_i(t_j) - v_j) ]
+          - k3 v_i(now)
 
 where ``(t_j, x_j, v_j)`` is neighbour j's latest State, its timestamp already on this
 robot's clock, and the robot's own state in each term is
@@ -14,6 +15,15 @@ robot's clock, and the robot's own state in each term is
 * ``none``: its own current state ``x_i(now), v_i(now)``.
 
 The sign is that of the paper's matrix form ``Psi = I(x)A - L(x)B`` (docs/analysis.md).
+
+The last term anchors the formation. The consensus part only compares robots with each
+other, so it makes the velocities agree but not agree on zero: a common velocity is left
+free, and whatever sets one (different delays on a digraph, the limits and the guard
+while the fleet forms up, estimator bias) slides the whole formation until a robot meets
+the fence. ``k3`` (``[gains] k3``, 1/s) damps each robot's own estimated velocity at
+the tick (not a neighbour's, not at its timestamp: no delay, no noise gain zeta), so the
+common velocity decays at the rate k3 and only the formation's place stays free.
+``k3 = 0`` is the paper's law.
 The output is the acceleration ``u`` and the velocity command integrated over the period::
 
     u       <- u * min(1, a_max / |u|)           (acceleration limit, keeps direction)
@@ -223,6 +233,7 @@ class Link:
 class ControllerParams:
     """Gains, own offset F_i, period and limits of one robot's controller.
 
+    ``k3`` is the absolute velocity damping (module doc; 0: the paper's law).
     ``zeta`` is the nominal coupling gain (1: no noise). ``max_speed`` (m/s) and
     ``max_accel`` (m/s^2) limit the norm of the commands (None: unlimited). Neighbour
     states older than ``max_age_s`` are ignored (None: always used). ``history_s`` sets
@@ -240,11 +251,14 @@ class ControllerParams:
     max_accel: float | None = None
     max_age_s: float | None = None
     history_s: float = 1.0
+    k3: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("k1", "k2", "zeta"):
+        for name in ("k1", "k2", "zeta", "k3"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"ControllerParams.{name} must be finite")
+        if self.k3 < 0:
+            raise ValueError(f"ControllerParams.k3 must be >= 0, got {self.k3!r}")
         for name in ("period_s", "history_s", "max_speed", "max_accel", "max_age_s"):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):
@@ -338,7 +352,13 @@ class ConsensusController:
             acc0 += weight * (k1 * (xi0 - sx0 - df0) + k2 * (vi0 - sv0))
             acc1 += weight * (k1 * (xi1 - sx1 - df1) + k2 * (vi1 - sv1))
             used.append(j)
-        return -p.zeta * acc0, -p.zeta * acc1, tuple(used), tuple(clamped)
+        u0, u1 = -p.zeta * acc0, -p.zeta * acc1
+        k3 = p.k3
+        if k3:
+            # the anchoring term: the own velocity now, whatever neighbours are used
+            u0 -= k3 * v0
+            u1 -= k3 * v1
+        return u0, u1, tuple(used), tuple(clamped)
 
     def step(
         self,

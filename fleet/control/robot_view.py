@@ -64,6 +64,7 @@ class RobotView:
         params = ControllerParams(
             k1=cfg.gains.k1,
             k2=cfg.gains.k2,
+            k3=cfg.gains.k3,
             offset=np.array(robots[robot_id].offset),
             period_s=period_s,
             self_delay=cfg.fleet.self_delay,

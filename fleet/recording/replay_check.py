@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
@@ -102,12 +103,22 @@ def _deviation(a: Any, b: Any) -> float:
     return 0.0 if a == b else math.inf
 
 
+def _logged_config(text: str, name: str) -> FleetConfig:
+    """The fleet file an agent stored in its log. A log written before ``[gains] k3``
+    existed ran the paper's law, which is ``k3 = 0``, not today's default: its file
+    (written with every key) has no k3, so it is read as 0."""
+    cfg = parse_config(text, name)
+    if "k3" not in tomllib.loads(text).get("gains", {}):
+        cfg = cfg.model_copy(update={"gains": cfg.gains.model_copy(update={"k3": 0.0})})
+    return cfg
+
+
 def _core_for(scan_meta: dict[str, Any], path: Path, config: FleetConfig | None) -> ControlCore:
     try:
         robot = str(scan_meta["robot"])
         radius = float(scan_meta["wheel_radius_m"])
         base = float(scan_meta["base_radius_m"])
-        cfg = config if config is not None else parse_config(
+        cfg = config if config is not None else _logged_config(
             str(scan_meta["config_toml"]), f"{path} (agent metadata)"
         )
     except (KeyError, TypeError, ValueError) as exc:

@@ -132,6 +132,30 @@ def test_summarize_already_in_formation() -> None:
     assert s.started_at == pytest.approx(T0 + DT)  # moved 1 cm > 5 mm at the first step
 
 
+def test_the_centre_drift_and_travel_after_forming_up() -> None:
+    # two robots close in on their offsets for 5 s, then slide together at 1 cm/s in x
+    # and 2 cm/s in y for 25 s (ground truth at 20 Hz)
+    t_rel = np.arange(0.0, 30.0 + 1e-9, 0.05)
+    slide = np.clip(t_rel - 5.0, 0.0, None)[:, None] * np.array([0.01, 0.02])
+    close = np.clip(1.0 - t_rel / 5.0, 0.0, None)
+    pos = OFF2[None] + slide[:, None, :]
+    pos[:, 1, 0] += 0.5 * close
+    vel = np.gradient(pos, t_rel, axis=0)
+    s = summarize(Trajectories(("a", "b"), T0 + t_rel, pos, vel), OFF2)
+    # the last 20 s: the centre moved 20 s x (1, 2) cm/s
+    assert s.centre_drift_mps == pytest.approx(math.hypot(0.01, 0.02), rel=1e-9)
+    # formed up once the error is under 5 cm and the velocities agree within 2 cm/s:
+    # at the first sample after the closing (5.05 s), then the slide to the end
+    assert s.formed_at == pytest.approx(T0 + 5.05, abs=1e-9)
+    assert s.centre_travel_m == pytest.approx(24.95 * math.hypot(0.01, 0.02), rel=1e-9)
+    # never within the tolerances: no travel, a drift still
+    apart = pos.copy()
+    apart[:, 1, 0] += 1.0
+    s2 = summarize(Trajectories(("a", "b"), T0 + t_rel, apart, vel), OFF2)
+    assert s2.centre_travel_m is None and s2.formed_at is None
+    assert s2.centre_drift_mps == pytest.approx(s.centre_drift_mps)
+
+
 def test_summarize_empty() -> None:
     empty = Trajectories(("a",), np.zeros(0), np.zeros((0, 1, 2)), np.zeros((0, 1, 2)))
     s = summarize(empty, np.zeros((1, 2)))

@@ -1,7 +1,8 @@
 """fleet.analysis.loop_model and fleet.analysis.asbuilt: the loop as built, checked two ways.
 
 1. Against the continuous analysis: as the rate grows and the lag and the estimator go,
-   the as-built margin tends to the exact margin of the paper's system (14).
+   the as-built margin tends to the exact margin of the paper's system (14), with the
+   law's velocity damping k3 too (then the common velocity's root -k3 counts).
 2. Against the production code run in time: the fleet's own ConsensusController and
    PlanarEstimator, fed event by event on the same tick grid (encoder reports, UWB fixes,
    States arriving after their delays, wheels with the first-order lag integrated
@@ -38,7 +39,7 @@ from fleet.analysis.loop_model import (
     monodromy,
     ntp_clock_errors,
 )
-from fleet.analysis.stability import char_system
+from fleet.analysis.stability import char_system, delay_verdict
 from fleet.analysis.stability import delay_scale_margin as continuous_margin
 from fleet.analysis.topology import Topology
 from fleet.config import load_config
@@ -58,9 +59,9 @@ def _scaled(topo: Topology, s: float) -> Topology:
 
 
 def _model(topo: Topology, zeta: float, plant: LoopPlant, phases: tuple[float, ...],
-           self_delay: str = "matched") -> LoopModel:
+           self_delay: str = "matched", k3: float = 0.0) -> LoopModel:
     return LoopModel(topo, K1, K2, zeta, (plant,) * topo.n, LoopTiming(phases),
-                     self_delay)  # type: ignore[arg-type]
+                     self_delay, k3=k3)  # type: ignore[arg-type]
 
 
 def test_the_common_translation_is_a_fixed_point() -> None:
@@ -118,18 +119,62 @@ def test_fast_sampling_without_lag_tends_to_the_continuous_system(zeta: float) -
     assert not spectral_radius(_model(_scaled(topo, 1.02 * exact), zeta, fast, (0.0,) * 4)).stable
 
 
+# k3 = 0.3: the slowest mode is the common velocity's decay (-0.3), not a disagreement;
+# k3 = 1: a disagreement, slowed by the damping (-0.65 against -0.87 without it)
+@pytest.mark.parametrize("k3", [0.3, 1.0])
+def test_fast_sampling_without_lag_tends_to_the_continuous_damped_system(k3: float) -> None:
+    topo, zeta = _physical(), 1.0
+    exact = continuous_margin(topo, K1, K2, zeta, zeta, "matched", k3=k3)[0]
+    assert exact > continuous_margin(topo, K1, K2, zeta, zeta, "matched")[0]
+    half = _scaled(topo, 0.5 * exact)
+    # the whole fleet's rightmost root off the translation: the verdict's
+    continuous = delay_verdict(half, K1, K2, zeta, zeta, "matched", k3=k3).rightmost_real
+    disagreement = char_system(half, K1, K2, zeta, "matched", k3=k3).rightmost().real
+    assert continuous == max(disagreement, -k3)
+    gaps = []
+    for rate in (50.0, 200.0):
+        r = spectral_radius(_model(half, zeta, LoopPlant(rate), (0.0,) * topo.n, k3=k3))
+        gaps.append(abs(r.rightmost_real - continuous))
+    assert gaps[1] < 0.4 * gaps[0]
+    assert gaps[1] < 0.05 * abs(continuous)
+    fast = LoopPlant(200.0)
+    below = _model(_scaled(topo, 0.95 * exact), zeta, fast, (0.0,) * 4, k3=k3)
+    above = _model(_scaled(topo, 1.02 * exact), zeta, fast, (0.0,) * 4, k3=k3)
+    assert spectral_radius(below).stable
+    assert not spectral_radius(above).stable
+
+
+def test_with_damping_the_common_velocity_is_no_neutral_mode() -> None:
+    """k3 = 0: a common velocity is a fixed point (up to the translation it adds) and its
+    eigenvalue 1 is set aside; k3 > 0, however small: it decays and is kept, so the
+    radius says how fast (the continuous verdict's -k3)."""
+    topo = _physical()
+    plant = LoopPlant(50.0)
+    tiny = 1e-6
+    r0 = spectral_radius(_model(topo, 1.0, plant, (0.0,) * 4))
+    r_tiny = spectral_radius(_model(topo, 1.0, plant, (0.0,) * 4, k3=tiny))
+    assert r0.rightmost_real < -0.5
+    assert r_tiny.stable and r_tiny.rightmost_real == pytest.approx(-tiny, rel=1e-3)
+    assert delay_verdict(topo, K1, K2, 1.0, 1.0, k3=tiny).rightmost_real == -tiny
+
+
 # --------------------------------------------------------------------------- in time
 
 
 def _run_production_loop(topo: Topology, zeta: float, plant: LoopPlant,
                          phases: tuple[float, ...], duration: float,
                          clock_error: np.ndarray | None = None,
-                         seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                         seed: int = 1, k3: float = 0.0, common_v: float = 0.0,
+                         mean_w: list[float] | None = None,
+                         p_sigma: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """The fleet's own controller and estimator on one axis, event by event; a State of
     j reaches i stamped ``clock_error[i, j]`` late, as a clock sync's error would move it.
+    The controllers damp with ``k3``; every robot starts moving at ``common_v``, from
+    positions ``p_sigma`` apart (normal, seeded).
 
     Returns the times of robot 0's ticks and the disagreement norm there (the spread of
-    the true positions and velocities about their means)."""
+    the true positions and velocities about their means); ``mean_w`` gets the mean true
+    velocity at those ticks."""
     n = topo.n
     T = plant.period_s
     est_model = plant.estimator
@@ -137,9 +182,9 @@ def _run_production_loop(topo: Topology, zeta: float, plant: LoopPlant,
     tau = plant.actuator_tau_s
     uwb_every = round(est_model.uwb_period_s / T)
     rng = np.random.default_rng(seed)
-    p = rng.normal(0.0, 0.05, n)
-    w = np.zeros(n)
-    cmd = np.zeros(n)
+    p = rng.normal(0.0, p_sigma, n)
+    w = np.full(n, common_v)
+    cmd = w.copy()
     t_now = 0.0
     controllers = []
     estimators = []
@@ -147,7 +192,7 @@ def _run_production_loop(topo: Topology, zeta: float, plant: LoopPlant,
         links = {topo.ids[j]: Link(topo.adjacency[i, j], (0.0, 0.0))
                  for j in range(n) if topo.adjacency[i, j]}
         controllers.append(ConsensusController(
-            ControllerParams(K1, K2, (0.0, 0.0), T, zeta=zeta, history_s=3.0), links))
+            ControllerParams(K1, K2, (0.0, 0.0), T, zeta=zeta, history_s=3.0, k3=k3), links))
         e = PlanarEstimator(est_model.params)
         estimators.append(e)
     latest: list[dict[str, TimedState]] = [{} for _ in range(n)]
@@ -229,6 +274,8 @@ def _run_production_loop(topo: Topology, zeta: float, plant: LoopPlant,
                 times.append(t)
                 dp, dw = p - p.mean(), w - w.mean()
                 spread.append(math.sqrt(float(dp @ dp + dw @ dw)))
+                if mean_w is not None:
+                    mean_w.append(float(w.mean()))
     return np.array(times), np.array(spread)
 
 
@@ -280,6 +327,53 @@ def test_the_production_loop_grows_or_decays_as_the_spectrum_predicts(
     # the same to 1e-3/s in a test run; 0.01/s allows for the envelope fit
     assert abs(measured - predicted.rightmost_real) < 0.01, (measured, predicted)
     assert (measured < 0) == predicted.stable
+
+
+# with the damping k3: x3.4 is stable at k3 = 0.5 (the k3 = 0 loop grows at +0.094/s
+# already at x3.2), x3.8 beyond the k3 = 1 loop's own margin (x3.50 at zeta = 1)
+@pytest.mark.parametrize(("scale", "k3"), [(3.4, 0.5), (3.8, 1.0)])
+def test_the_damped_production_loop_grows_or_decays_as_the_spectrum_predicts(
+    scale: float, k3: float
+) -> None:
+    topo = _scaled(_physical(), scale)
+    est = EstimatorModel(encoder_lead_s=0.006, uwb_lead_s=0.003, uwb_tick=2)
+    plant = LoopPlant(50.0, 0.05, 0.0, est)
+    phases = (0.0, 0.0053, 0.0121, 0.0167)
+    predicted = spectral_radius(_model(topo, 1.0, plant, phases, k3=k3))
+    times, spread = _run_production_loop(topo, 1.0, plant, phases, duration=40.0, k3=k3)
+    measured = _growth(times, spread, t0=10.0)
+    assert abs(measured - predicted.rightmost_real) < 0.01, (measured, predicted)
+    assert (measured < 0) == predicted.stable
+
+
+@pytest.mark.parametrize("k3", [0.0, 1.0])
+def test_the_common_velocity_of_the_production_loop_decays_at_the_damping(k3: float) -> None:
+    """A fleet started moving together, in consensus: without damping it keeps moving
+    (the neutral mode); with k3 its mean velocity decays at the rate of the loop's real
+    eigenvalue next to exp(-k3 P T) (-k3 and a little more: the wheels' lag, the hold,
+    the filter; -1.08/s for k3 = 1)."""
+    topo = _physical()
+    est = EstimatorModel(encoder_lead_s=0.006, uwb_lead_s=0.003, uwb_tick=2)
+    plant = LoopPlant(50.0, 0.05, 0.0, est)
+    phases = (0.0, 0.0053, 0.0121, 0.0167)
+    mean_w: list[float] = []
+    times, _ = _run_production_loop(topo, 1.0, plant, phases, duration=6.0, k3=k3,
+                                    common_v=0.2, mean_w=mean_w, p_sigma=0.0)
+    w = np.abs(np.array(mean_w))
+    a, b = np.searchsorted(times, [1.0, 5.0])
+    measured = math.log(w[b] / w[a]) / (times[b] - times[a])
+    if k3 == 0.0:
+        assert abs(measured) < 1e-3 and w[-1] == pytest.approx(0.2, rel=1e-3)
+        return
+    model = _model(topo, 1.0, plant, phases, k3=k3)
+    phi, _ = monodromy(model)
+    span = model.hyperperiod * model.period_s
+    eigs = np.linalg.eigvals(np.asarray(phi))
+    real = eigs[(np.abs(eigs.imag) < 1e-9) & (eigs.real > 0)].real
+    lam = real[np.argmin(np.abs(np.log(real) / span + k3))]
+    predicted = math.log(lam) / span
+    assert -1.1 * k3 < predicted < -k3
+    assert abs(measured - predicted) < 0.01 * k3, (measured, predicted)
 
 
 def test_the_margin_is_the_first_loss_of_stability_over_the_pieces() -> None:

@@ -39,6 +39,7 @@ def make_problem(
     v0: FloatArray | None = None,
     offsets: FloatArray | None = None,
     self_delay: str = "matched",
+    k3: float = 0.0,
 ) -> SimProblem:
     n = adjacency.shape[0]
     d = np.where(adjacency > 0, np.broadcast_to(np.asarray(delays, float), (n, n)), 0.0)
@@ -52,6 +53,7 @@ def make_problem(
         v0=np.zeros((n, 2)) if v0 is None else v0,
         offsets=np.zeros((n, 2)) if offsets is None else offsets,
         self_delay=self_delay,  # type: ignore[arg-type]
+        k3=k3,
     )
 
 
@@ -116,7 +118,7 @@ def dde_reference(
         else:
             hi = np.stack([z[:n][tg], z[n:][tg]])
         term = problem.k1 * (hi[0] - hj[0]) + problem.k2 * (hi[1] - hj[1])
-        u = -zeta * np.bincount(tg, weights=w * term, minlength=n)
+        u = -zeta * np.bincount(tg, weights=w * term, minlength=n) - problem.k3 * z[n:]
         return np.concatenate([z[n:], u])
 
     taus = np.unique(tau[tau > 0])
@@ -159,9 +161,11 @@ def test_paper4_accuracy_against_fine_step() -> None:
     assert coarse.summary()["converged"]
 
 
-@pytest.mark.parametrize("self_delay", ["matched", "none"])
-def test_against_independent_solver(self_delay: str) -> None:
-    # off-grid delays exercise the interpolated taps; start velocities the t = 0 kink
+@pytest.mark.parametrize(("self_delay", "k3"),
+                         [("matched", 0.0), ("none", 0.0), ("matched", 0.8), ("none", 0.8)])
+def test_against_independent_solver(self_delay: str, k3: float) -> None:
+    # off-grid delays exercise the interpolated taps; start velocities the t = 0 kink;
+    # k3 > 0 the law's fresh damping (matched then takes the exponential scan)
     p = paper4((0.1313, 0.1207, 0.1111, 0.1033), self_delay)
     p = make_problem(
         p.adjacency,
@@ -169,12 +173,55 @@ def test_against_independent_solver(self_delay: str) -> None:
         p.x0,
         v0=np.array([[0.2, 0.0], [0.0, 0.0], [-0.1, 0.0], [0.0, 0.0]]),
         self_delay=self_delay,
+        k3=k3,
     )
     ref = dde_reference(p, 2.0, 4.0)
     res = simulate(p, duration=4.0, dt=1e-3, noise=ZETA2, n_out=201)
+    if k3:
+        assert "expm-scan" in res.method
     z = ref(res.t)
     assert np.abs(res.x[0, :, :, 0] - z[:, :4]).max() < 1e-8
     assert np.abs(res.v[0, :, :, 0] - z[:, 4:]).max() < 1e-8
+
+
+@pytest.mark.parametrize("rate", [None, 50.0])
+def test_damping_stops_the_drift_the_delays_leave(rate: float | None) -> None:
+    """Experiment 2's ring from rest: different delays on a digraph leave the matched law
+    a common drift velocity (the first-order one of tests/control), which k3 damps;
+    continuous and sampled, general path and fast-forward agree with each other."""
+    p = paper4()
+    drift = simulate(p, duration=40.0, noise=ZETA2, sampled_rate_hz=rate, n_out=401)
+    damped_p = make_problem(p.adjacency, p.delays, p.x0, k3=0.5)
+    damped = simulate(damped_p, duration=40.0, noise=ZETA2, sampled_rate_hz=rate, n_out=401)
+    v_drift = drift.v[0, -1].mean(axis=0)
+    assert abs(v_drift[0]) > 1e-3  # about -5 mm/s, forever
+    assert np.abs(damped.v[0, -1]).max() < 1e-6
+    # at rest where the transient left it: the centre moved less than without damping
+    assert abs(damped.x[0, -1, :, 0].mean() - 2.5) < abs(drift.x[0, -1, :, 0].mean() - 2.5)
+    if rate is None:
+        assert damped.fast_forward_from_s is not None  # the damped fill of the consensus
+        full = simulate(damped_p, duration=40.0, noise=ZETA2, n_out=401, fast_forward=False)
+        assert np.abs(full.x - damped.x).max() <= 1e-9
+
+
+def test_damped_consensus_motion_is_filled_in_exactly() -> None:
+    # in formation and moving together: only the damping acts, v = v0 exp(-k3 t)
+    n, k3 = 4, 0.7
+    offsets = np.random.default_rng(3).uniform(-2, 2, (n, 2))
+    x0 = offsets + np.array([1.0, -0.5])
+    v0 = np.tile([0.3, -0.2], (n, 1))
+    p = make_problem(ring(n), 0.07, x0, v0=v0, offsets=offsets, k2=1.4, k3=k3)
+    t_end = 10.0
+    for freeze in (True, False):
+        if freeze:
+            res = simulate(p, duration=t_end, noise=ZETA2, n_out=41)
+        else:
+            options = sim_options(duration=t_end, noise=ZETA2, n_out=41)
+            res = Engine(sim_plan.build_plan(p, options, axes=(0, 1))).run()
+        gone = -np.expm1(-k3 * res.t) / k3
+        exact = x0[None] + gone[:, None, None] * v0[None]
+        assert np.abs(res.x[0] - exact).max() < 1e-10
+        assert np.abs(res.v[0] - np.exp(-k3 * res.t)[:, None, None] * v0[None]).max() < 1e-10
 
 
 def test_convergence_order_off_grid_delays() -> None:

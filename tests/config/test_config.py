@@ -219,7 +219,8 @@ REJECTIONS = [
     # unknown keys at every level
     ("colour = 1\n" + MINIMAL, "colour", ["unknown key 'colour'", "fleet, gains, robots"]),
     ("[fleet]\nnmae = 'x'\n" + MINIMAL, "fleet.nmae", ["unknown key", "did you mean 'name'?"]),
-    ("[gains]\nk3 = 1\n" + MINIMAL, "gains.k3", ["unknown key 'k3'", "k1, k2"]),
+    ("[gains]\nk4 = 1\n" + MINIMAL, "gains.k4", ["unknown key 'k4'", "k1, k2, k3"]),
+    ("[gains]\nk3 = -0.5\n" + MINIMAL, "gains.k3", ["at least 0", "[0, 1000]"]),
     (MINIMAL + "[zenoh]\nmodes = 'peer'\n", "zenoh.modes", ["unknown key", "'mode'"]),
     (FOUR + '[[robots]]\nid = "r5"\ncolor = "red"\n', "robots[4].color", ["unknown key"]),
     (MINIMAL + "wieght = 2\n", "links[0].wieght", ["unknown key", "did you mean 'weight'?"]),

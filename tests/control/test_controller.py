@@ -17,7 +17,7 @@ import pytest
 
 import sim_hw.world as world
 from fleet.analysis.sim import NoiseSpec, SimProblem, simulate, spread
-from fleet.config import load_config
+from fleet.config import load_config, parse_config
 from fleet.control import kinematics as kin
 from fleet.control.controller import (
     ConsensusController,
@@ -27,6 +27,7 @@ from fleet.control.controller import (
     TimedState,
 )
 from fleet.control.estimator import EstimatorParams, PlanarEstimator
+from fleet.control.robot_view import RobotView
 
 PHYSICAL = Path(__file__).resolve().parents[2] / "examples" / "paper_physical.toml"
 
@@ -102,7 +103,8 @@ def _own(t: float) -> tuple[list[float], list[float]]:
     return [1.0 + 0.5 * t + t * t, 2.0], [0.5 + 2.0 * t, 0.0]
 
 
-def _controller(self_delay: str, interpolation: str = "hermite") -> ConsensusController:
+def _controller(self_delay: str, interpolation: str = "hermite",
+                k3: float = 0.0) -> ConsensusController:
     params = ControllerParams(
         k1=K1,
         k2=K2,
@@ -110,6 +112,7 @@ def _controller(self_delay: str, interpolation: str = "hermite") -> ConsensusCon
         period_s=T,
         self_delay=self_delay,  # type: ignore[arg-type]
         interpolation=interpolation,  # type: ignore[arg-type]
+        k3=k3,
     )
     ctrl = ConsensusController(params, {"j": Link(1.0, np.array([-0.3, 0.3]))})
     for t in (0.0, 0.02):
@@ -145,6 +148,62 @@ def test_single_step_by_hand(self_delay: str, interpolation: str, u_x: float) ->
     # a second step integrates from v_cmd, not from the estimate
     out2 = ctrl.step(0.06, *_own(0.06), {})
     np.testing.assert_allclose(out2.v_cmd, out.v_cmd, atol=0)
+
+
+@pytest.mark.parametrize("self_delay", ["matched", "none"])
+def test_damping_acts_on_the_fresh_own_velocity(self_delay: str) -> None:
+    """k3 takes the own estimate of this tick (v = 0.58 at now = 0.04; matched compares
+    the neighbour with the own state at t_j = 0.03, where v = 0.56): not the history,
+    not scaled by zeta, and with no neighbour at all too."""
+    undamped = _controller(self_delay).step(0.04, *_own(0.04), NEIGHBOUR)
+    ctrl = _controller(self_delay, k3=0.5)
+    x, v = _own(0.04)
+    out = ctrl.step(0.04, x, v, NEIGHBOUR)
+    np.testing.assert_allclose(out.u_law, undamped.u_law - 0.5 * np.array(v), rtol=0, atol=1e-15)
+    assert out.used == ("j",)
+    # zeta scales the coupling only
+    params = dataclasses.replace(ctrl.params, zeta=2.0)
+    twice = ConsensusController(params, ctrl.links)
+    for t in (0.0, 0.02):
+        twice.history.push(t, *_own(t))
+    out2 = twice.step(0.04, x, v, NEIGHBOUR)
+    np.testing.assert_allclose(out2.u_law, 2.0 * undamped.u_law - 0.5 * np.array(v), atol=1e-15)
+    # neighbours gone (stale or not heard yet): the robot brakes instead of coasting
+    alone = ctrl.step(0.06, [1.0, 2.0], [0.4, -0.2], {})
+    np.testing.assert_allclose(alone.u_law, [-0.2, 0.1], rtol=0, atol=1e-15)
+    assert alone.used == ()
+
+
+def test_damping_of_zero_is_the_papers_law_bit_for_bit() -> None:
+    # the law written out as the paper has it, against the controller with k3 = 0
+    rng = np.random.default_rng(5)
+    ctrl = _controller("matched", k3=0.0)
+    for k in range(2, 40):
+        t = k * T
+        x, v = rng.normal(size=2).tolist(), rng.normal(size=2).tolist()
+        nb = TimedState(t - 0.013, rng.normal(size=2), rng.normal(size=2))
+        out = ctrl.step(t, x, v, {"j": nb})
+        xi0, xi1, vi0, vi1, _ = ctrl.history.at_xy(nb.t)
+        want = (-(K1 * (xi0 - nb.xy[0] - 0.6) + K2 * (vi0 - nb.xy[2])),
+                -(K1 * (xi1 - nb.xy[1] - 0.0) + K2 * (vi1 - nb.xy[3])))
+        assert (float(out.u_law[0]), float(out.u_law[1])) == want
+
+
+def test_the_robot_view_gives_the_controller_the_configs_damping() -> None:
+    base = '[[robots]]\nid = "a"\n[[robots]]\nid = "b"\n[[links]]\nfrom = "a"\nto = "b"\n'
+    from fleet.config.model import K3_DEFAULT
+
+    assert K3_DEFAULT > 0
+    assert RobotView.of(parse_config(base), "b").params.k3 == K3_DEFAULT
+    paper = parse_config("[gains]\nk3 = 0\n" + base)
+    assert RobotView.of(paper, "b").params.k3 == 0.0
+    # the paper's files are the paper's law, explicitly
+    for name in ("paper_exp1.toml", "paper_exp2.toml", "paper_physical.toml"):
+        assert load_config(PHYSICAL.parent / name).gains.k3 == 0.0
+    with pytest.raises(ValueError, match="k3"):
+        ControllerParams(k1=1.0, k2=1.0, offset=np.zeros(2), period_s=T, k3=-0.1)
+    with pytest.raises(ValueError, match="k3"):
+        ControllerParams(k1=1.0, k2=1.0, offset=np.zeros(2), period_s=T, k3=math.nan)
 
 
 def test_limits_keep_direction_and_stale_or_unknown_neighbours() -> None:
@@ -215,6 +274,7 @@ def _closed_loop(problem: SimProblem, rate: float, duration: float) -> np.ndarra
             offset=problem.offsets[i],
             period_s=period,
             self_delay=problem.self_delay,
+            k3=problem.k3,
         )
         ctrls.append(ConsensusController(params, links))
         for j in range(n):
@@ -270,6 +330,26 @@ def _quantised(problem: SimProblem, rate: float) -> SimProblem:
     # t - ceil(tau * rate) / rate: the delay the digital loop really sees
     q = np.ceil(problem.delays * rate - 1e-9) / rate
     return dataclasses.replace(problem, delays=np.where(problem.adjacency > 0, q, 0.0))
+
+
+@pytest.mark.parametrize(("self_delay", "k3"), [("none", 0.8), ("matched", 0.8)])
+def test_damped_closed_loop_matches_simulate(self_delay: str, k3: float) -> None:
+    """The controllers with k3 against the simulator's sampled law with k3 (its loop over
+    samples): the same to round-off; and the drift the undamped loop keeps is gone."""
+    cfg = load_config(PHYSICAL)
+    rate, duration = float(cfg.fleet.rate_hz), 30.0
+    problem = SimProblem.from_config(cfg, self_delay=self_delay)  # type: ignore[arg-type]
+    assert problem.k3 == 0.0  # the paper's file
+    quant = _quantised(dataclasses.replace(problem, k3=k3), rate)
+    loop = _closed_loop(quant, rate, duration)
+    res = simulate(quant, duration=duration, dt=1e-3, noise=NoiseSpec(mode="constant",
+                   constant=1.0), sampled_rate_hz=rate, output_dt=1 / rate)
+    assert "sampled-loop" in res.method
+    assert float(np.max(np.abs(loop - res.x[0]))) < 1e-9
+    v_end = (loop[-1] - loop[-2]) * rate
+    assert float(np.max(np.abs(v_end))) < 1e-6
+    if self_delay == "matched":
+        assert float(np.max(np.abs(_drift(quant)))) > 1e-3  # what k3 = 0 would keep
 
 
 @pytest.mark.parametrize("self_delay", ["matched", "none"])

@@ -175,13 +175,13 @@ def test_fleet_demo_default_converges_and_measures_its_links(
         # the age at use adds up to one control period (20 ms) and the estimate's age
         assert link["latency_ms"] <= link["age_ms"] < link["latency_ms"] + 25.0, link
     # The verdict on the ages the controllers saw (each less half a period: the transport
-    # delay), on the loop as built: still stable, near the configured delays' x1.147
+    # delay), on the loop as built: still stable, near the configured delays' x1.309
     # (tests/ops/test_verdicts_agree.py holds the tools together)
     verdict = summary["measured_delays_verdict"]
     assert verdict["stable"] is True and verdict["delay_scale_margin"] > 1.0, verdict
     assert (verdict["delay_input"], verdict["plant"]) == ("age_at_use", "as_built")
     assert summary["configured_delays_verdict"] == {
-        "stable": True, "delay_scale_margin": pytest.approx(1.147, abs=0.01),
+        "stable": True, "delay_scale_margin": pytest.approx(1.309, abs=0.01),
         "plant": "as_built"}
     for robot in summary["per_robot"].values():
         assert robot["exit_code"] == 0
@@ -245,7 +245,11 @@ def test_delays_above_the_margin_do_not_converge_and_stay_inside(tmp_path: Path)
     # 0.5 s any hiccup of 80 ms holds a robot (one CI run: the fleet never swung out to
     # the fence in 20 s); the test is about the margin and the fence, not staleness.
     room = "room = [[1.0, 1.6], [3.0, 3.7]]\nneighbour_stale_s = 1.0"
-    cfg = parse_config(_ring4("too-slow", 0.40, room, starts), "ring4-slow")
+    # The paper's law (k3 = 0): the default velocity damping k3 = 1 makes the same fleet
+    # swing so much less that in 20 s it no longer reaches the fence this test is about.
+    text = _ring4("too-slow", 0.40, room, starts).replace("k2 = 1.4", "k2 = 1.4\nk3 = 0.0")
+    cfg = parse_config(text, "ring4-slow")
+    assert cfg.gains.k3 == 0.0
     assert configured_delays_stable(analyze(cfg)) is False
     summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=20.0, console=_quiet())
     assert summary["converged"] is False

@@ -143,7 +143,8 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
     assert all(lk["colour"] == "unknown" and lk["tau_ms"] is None for lk in snap["links"])
 
     # Every link at its configured delay: the verdict is fleet analyze's, the loop as
-    # built (x1.147 over zeta in [1, 2]; the continuous model says x2.2219)
+    # built (x1.309 over zeta in [1, 2] with the default k3 = 1; the continuous model says
+    # x2.417)
     taus = fleet4.taus(1.0)
     fleet4.until(lambda s: not s["unmeasured"] and not s["formation"]["missing"],
                  lambda: (fleet4.publish(taus), fleet4.publish_poses((1.0, 2.0))))
@@ -152,7 +153,7 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
     json.dumps(snap, allow_nan=False)  # JSON-able, no NaN/inf
     v = snap["verdict"]
     margin = analyze(cfg)["delays"]["delay_scale_margin"]
-    assert margin == pytest.approx(1.147, abs=0.01)
+    assert margin == pytest.approx(1.309, abs=0.01)
     ages = {(d.source, d.target): d.delay + 0.01 for d in cfg.directed_links()}
     assert analyze_measured(cfg, ages, "age_at_use")["delays"]["delay_scale_margin"] == \
         pytest.approx(margin, rel=1e-9)
@@ -160,7 +161,7 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
     assert v["delay_scale_margin"] == pytest.approx(margin, rel=1e-3)
     assert v["exact_tau_max"] == pytest.approx(0.15779, rel=1e-3)
     assert v["share"] == pytest.approx(1 / margin, rel=1e-3)
-    assert v["colour"] == "yellow"  # 1 / 1.147 = 0.87 of the margin
+    assert v["colour"] == "yellow"  # 1 / 1.309 = 0.76 of the margin
     assert len(snap["links"]) == len(cfg.directed_links())
     for lk in snap["links"]:
         assert lk["tau_ms"] == pytest.approx(lk["configured_s"] * 1e3)
@@ -197,7 +198,7 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
     assert snap["verdict"]["delay_scale_margin"] == pytest.approx(margin / 0.5, rel=1e-3)
     assert all(lk["colour"] == "green" for lk in snap["links"])
 
-    # x1.5: over the margin (1.147 / 1.5 = 0.76), the fleet's share 1.31: every link red.
+    # x1.5: over the margin (1.309 / 1.5 = 0.87), the fleet's share 1.15: every link red.
     fleet4.until(lambda s: _tau(s, "r4", "r1") == pytest.approx(123.0),
                  lambda: fleet4.publish(fleet4.taus(1.5)))
     mon.update_verdict()
@@ -359,7 +360,7 @@ def test_monitor_once_on_the_running_physical_experiment(tmp_path: Path) -> None
             assert want - 10.5 <= lk["delay_ms"] == pytest.approx(lk["age_ms"] - 10.0), lk
         v = snap["verdict"]
         print(f"verdict {v}")
-        # the as-built verdict on those delays: near the configured delays' x1.147, so a
+        # the as-built verdict on those delays: near the configured delays' x1.309, so a
         # loaded machine's extra milliseconds may tip it (exit 3), never far
         assert (v["stable"] is True) == (proc.returncode == 0)
         assert 0.85 * configured <= v["delay_scale_margin"] <= 1.1 * configured, v

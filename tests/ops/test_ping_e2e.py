@@ -98,7 +98,7 @@ def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
     report: dict[str, Any] = json.loads(clock.stdout)
     assert report["delay_estimate"] == "clock"
     # each direction's own delay, judged on the loop as built: the configured delays'
-    # margin (x1.147) less what the proxy, Zenoh and the worst of 20 samples add (one
+    # margin (x1.309) less what the proxy, Zenoh and the worst of 20 samples add (one
     # quiet run x1.054; the verdict is near 1, so a loaded machine may tip it over)
     assert report["delay_input"] == "one_way"
     configured = analyze(cfg)["delays"]["delay_scale_margin"]

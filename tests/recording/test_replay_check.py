@@ -120,3 +120,17 @@ def test_not_an_agent_log_is_one_clear_error(tmp_path: Path) -> None:
     text.write_text("hello")
     with pytest.raises(FleetError, match="not an MCAP file"):
         check_log(text)
+
+
+def test_a_log_from_before_k3_is_checked_on_the_paper_law() -> None:
+    """Agent logs store the whole fleet file; one written before ``[gains] k3`` existed
+    ran the paper's law, so its missing k3 means 0, not today's default of 1."""
+    from fleet.config import load_config, to_toml
+    from fleet.recording.replay_check import _logged_config
+
+    root = Path(__file__).resolve().parents[2]
+    text = to_toml(load_config(root / "fleet" / "examples" / "paper_physical.toml"))
+    assert "k3 = 1.0" in text
+    assert _logged_config(text, "new log").gains.k3 == 1.0
+    old = "\n".join(ln for ln in text.splitlines() if not ln.startswith("k3 ="))
+    assert _logged_config(old, "old log").gains.k3 == 0.0

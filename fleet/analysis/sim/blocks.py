@@ -7,6 +7,11 @@ delayed terms from the history and writing the new s and s' into it.
   3-point Gauss rule on the forcing's cubic, solved over the block by a parallel scan;
 * instantaneous links: classical RK4 per step;
 * ``sampled_rate_hz``: u computed at each sample and held.
+
+The law's damping ``-k3 v`` (k3 > 0) is a fresh own term: it joins the 2x2 ODE's
+velocity coefficient (``v' = -p y - (q + k3) v + forcing``, ``matched`` with p = q = 0),
+so ``matched`` then takes the scan as ``none`` does; RK4 and the sampled loop add it to
+u at each evaluation.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ class Integrator:
         self.n, self.R, self.A = plan.n, plan.runs, plan.n_axes
         self.h, self.r = plan.h, plan.sample_every
         self.k1, self.k2 = plan.problem.k1, plan.problem.k2
+        self.k3 = plan.problem.k3  # the fresh damping -k3 v, not scaled by zeta
         self.const_zeta = plan.const_zeta
         self.y = y
         self.v = v
@@ -55,8 +61,9 @@ class Integrator:
         self, k0: int, B: int, Z: FloatArray, rows: IntArray
     ) -> tuple[FloatArray, FloatArray]:
         """Advance B steps; returns y, v at block rows ``rows`` (the last is B - 1)."""
-        k1, k2 = self.k1, self.k2
-        if self.instant.kind == "zero":
+        k1, k2, k3 = self.k1, self.k2, self.k3
+        kind = self.instant.kind
+        if kind == "zero" and not k3:
             return self._block_exact(k0, B, Z, rows)
         Q, (kj1, kj2), nt = self.reader.read(k0, B + 1, 1, [(1.0, 0.0), (0.0, 1.0)])
         qn = Q[1:] if nt is None else Q[1:] + nt[1:]
@@ -64,19 +71,26 @@ class Integrator:
         if k0 == 0:
             q0 = Q[0] if nt is None else Q[0] + nt[0]
             q0 = q0 + self.instant.apply(self.s0)
-            self.hist.set_d0(self.v, -Z[0][None, :, None] * q0)
-        if self.instant.kind == "diag":
+            u0 = -Z[0][None, :, None] * q0
+            if k3:
+                u0 = u0 - k3 * self.v
+            self.hist.set_d0(self.v, u0)
+        if kind in ("zero", "diag"):
             Y, V = self._scan_block(B, Q, kj1, kj2, nh, Z)
         else:
             Y, V = self._rk4_block(B, Q, kj1, kj2, nh, Z)
-        own = self.instant.apply(k1 * Y + k2 * V)
+        own = np.zeros_like(Y) if kind == "zero" else self.instant.apply(k1 * Y + k2 * V)
         U = own + qn
         self._zeta_scale_next(U, Z)
+        if k3:
+            U -= k3 * V
         UL = None
         if self.hist.dlbuf is not None:
             # u at the end of each step: that step's zeta and held noise
             UL = own + (Q[1:] if nh is None else Q[1:] + nh)
             self._zeta_scale(UL, Z)
+            if k3:
+                UL -= k3 * V
         self.hist.write(k0, Y, V, U, UL)
         return Y[rows], V[rows]
 
@@ -154,12 +168,14 @@ class Integrator:
         return c0, c1, alpha, beta
 
     def _own_coeffs(self, Z: FloatArray, B: int) -> tuple[FloatArray, FloatArray]:
+        """(p, q) of the fresh own part ``v' = -p y - q v``: zeta times the
+        instantaneous links' own gains, and the damping k3 (no zeta) in q."""
         d = self.instant.diag.reshape(self.n, 1, 1)
         if self.const_zeta:
             z = float(Z[0, 0])
-            return z * self.k1 * d, z * self.k2 * d
+            return z * self.k1 * d, z * self.k2 * d + self.k3
         zz = Z[:B, None, :, None]
-        return d * zz * self.k1, d * zz * self.k2
+        return d * zz * self.k1, d * zz * self.k2 + self.k3
 
     def _scan_block(
         self,
@@ -263,7 +279,8 @@ class Integrator:
             z = -Z[j][None, :, None]
 
             def acc(yy: FloatArray, vv: FloatArray, f: FloatArray, z: FloatArray = z) -> FloatArray:
-                return z * (self.instant.apply(k1 * yy + k2 * vv) + f)
+                out = z * (self.instant.apply(k1 * yy + k2 * vv) + f)
+                return out - self.k3 * vv if self.k3 else out
 
             a1y, a1v = v, acc(y, v, c0[j])
             a2y = v + 0.5 * h * a1v
@@ -300,7 +317,7 @@ class Integrator:
         uidx = np.where(slot >= ks, (slot - ks) // r + 1, 0)  # 0 = held from before
         z_ext = np.concatenate([self.z_held[None, :], zsamp], axis=0)
         zstep = z_ext[uidx]  # zeta in effect on steps k0 .. k0 + B
-        if self.instant.kind == "zero":
+        if self.instant.kind == "zero" and not self.k3:
             Y, V, U, UL = self._held_delayed(k0, B, Q, zsamp, uidx)
         else:
             Y, V, U, UL = self._held_loop(k0, B, ks, Q, zsamp)
@@ -336,8 +353,9 @@ class Integrator:
     def _held_loop(
         self, k0: int, B: int, ks: int, Q: FloatArray, zsamp: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """The law needs the fresh state at each sample: a loop over the samples, each
-        period's steps at once. Returns y, v, u from and u up to each step."""
+        """The law needs the fresh state at each sample (instantaneous links, or the
+        damping k3): a loop over the samples, each period's steps at once. Returns y, v,
+        u from and u up to each step."""
         h, r, k1, k2 = self.h, self.r, self.k1, self.k2
         n, R, A = self.n, self.R, self.A
         Y = np.empty((B, n, R, A))
@@ -351,6 +369,8 @@ class Integrator:
             if k % r == 0:
                 i = (k - ks) // r
                 u = -zsamp[i][None, :, None] * (self.instant.apply(k1 * y + k2 * v) + Q[i])
+                if self.k3:
+                    u = u - self.k3 * v  # the damping on the fresh velocity, held too
                 if k == 0:
                     self.hist.set_d0(self.v, u)
             if k == end:

@@ -5,8 +5,13 @@ Per axis (x and y are independent and run together as a trailing axis of size 2)
 
     x_i' = v_i,   v_i' = u_i
     matched (eq. 14):  u_i(t) = -zeta(t) sum_j a_ij [k1 (x_i - x_j - (F_i - F_j)) + k2 (v_i - v_j)]
-                                 with every state on the right taken at t - tau_ij
+                                 - k3 v_i(t)
+                                 with every state in the sum taken at t - tau_ij
     none:              the same with the robot's own x_i(t), v_i(t) taken fresh
+
+(``k3``: the law's absolute velocity damping, fresh, not scaled by zeta; 0 is the paper's
+system (14). With k3 > 0 the ``matched`` law has a fresh own term, and takes the paths
+of one: the scan, the sampled loop.)
 
 with a constant history (x0, v0) for t <= 0.
 
@@ -61,6 +66,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import numpy.typing as npt
 
 from fleet.analysis.sim.blocks import Integrator
 from fleet.analysis.sim.fast import FastExact
@@ -233,11 +239,12 @@ class Engine:
         if keep < T:
             x, v, zo = x[:, :keep].copy(), v[:, :keep].copy(), zo[:keep]
         x0, v0 = problem.x0, problem.v0
+        gone, left = consensus_motion(problem.k3, t)
         for a in range(2):
             if a not in ax:
-                # an axis left out moves in exact consensus: x = x0 + v0 t
-                x[..., a] = x0[None, None, :, a] + t[None, :, None] * v0[None, None, :, a]
-                v[..., a] = v0[None, None, :, a]
+                # an axis left out moves in exact consensus: x = x0 + v0 t (k3 = 0)
+                x[..., a] = x0[None, None, :, a] + gone[None, :, None] * v0[None, None, :, a]
+                v[..., a] = left[None, :, None] * v0[None, None, :, a]
                 peak = float(np.abs(x[:, -1, :, a]).max()) if keep else 0.0
                 self.max_abs = np.maximum(self.max_abs, peak)
         for r in np.flatnonzero(~self.alive):
@@ -383,16 +390,18 @@ class Engine:
         v_end: FloatArray,
     ) -> int:
         """Fast-forward: outputs after grid index k_ff follow the exact consensus motion
-        x_i = F_i + c + w (t - t_ff), v_i = w (w = 0 for the "none" model)."""
+        x_i = F_i + c + w (t - t_ff), v_i = w (w = 0 for the "none" model; with k3 > 0
+        the common velocity decays: :func:`consensus_motion`)."""
         plan = self.plan
         c = y_end.mean(axis=0)  # (R, A)
         w = v_end.mean(axis=0) if plan.problem.self_delay == "matched" else np.zeros_like(c)
         dt_rest = (plan.out_idx[filled:] - k_ff) * plan.h
+        gone, left = consensus_motion(plan.problem.k3, dt_rest)
         F = plan.problem.offsets
         for ia, a in enumerate(plan.axes):
             ci, wi = c[:, ia, None, None], w[:, ia, None, None]
-            x[:, filled:, :, a] = F[None, None, :, a] + (ci + wi * dt_rest[None, :, None])
-            v[:, filled:, :, a] = wi
+            x[:, filled:, :, a] = F[None, None, :, a] + (ci + wi * gone[None, :, None])
+            v[:, filled:, :, a] = wi * left[None, :, None]
         zo[filled:] = zo[filled - 1]
         if filled < x.shape[1]:
             xa, va = x[:, filled:][..., plan.axes], v[:, filled:][..., plan.axes]
@@ -425,6 +434,16 @@ class Engine:
             integ.v[:, runs] = np.nan
             integ.hist.kill(runs)
         return bool(np.any(self.alive))
+
+
+def consensus_motion(k3: float, t: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """A fleet in consensus with common velocity w at time 0 is, at times ``t`` later,
+    ``gone * w`` further and moving at ``left * w``: ``(t, 1)`` without damping,
+    ``((1 - exp(-k3 t)) / k3, exp(-k3 t))`` with (the law's ``-k3 v``)."""
+    t = np.asarray(t, dtype=np.float64)
+    if k3 == 0.0:
+        return t, np.ones_like(t)
+    return -np.expm1(-k3 * t) / k3, np.exp(-k3 * t)
 
 
 def simulate(

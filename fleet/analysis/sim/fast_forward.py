@@ -21,8 +21,10 @@ class FastForward:
     """Detects when the rest of a run is the exact consensus motion.
 
     In consensus (every x_i - F_i equal, every v_i equal, over the whole history the law
-    reads) the matched law applies no force, so x_i = F_i + c + w t from there on; the
-    ``none`` model needs w = 0 too. A run within ``tol`` of that stays within ``tol``
+    reads) the matched law applies no force but its damping ``-k3 v``, so x_i = F_i + c +
+    w t from there on (with k3 > 0 the common velocity decays:
+    :func:`~fleet.analysis.sim.engine.consensus_motion`); the ``none`` model needs w = 0
+    too. A run within ``tol`` of that stays within ``tol``
     times the transient gain of it if the disagreement dynamics are stable, which is
     checked once (``fleet.analysis.stability``) when the tolerance is first met over the
     window.
@@ -102,7 +104,7 @@ class FastForward:
         delays = np.where(p.delays < self.h * TINY_DELAY_STEPS, 0.0, p.delays)
         try:
             topo = Topology.from_matrices(p.adjacency, delays, p.ids)
-            cs = char_system(topo, p.k1, p.k2, self.z, p.self_delay)
+            cs = char_system(topo, p.k1, p.k2, self.z, p.self_delay, k3=p.k3)
             size = (cs.default_nodes() + 2) * cs.m if cs.taus else 2 * cs.m
             if _FF_EIG_S * size**3 > budget_s:
                 _log.debug("simulate: stability check (size %d) dearer than integrating", size)

@@ -126,7 +126,8 @@ def axes_to_integrate(problem: SimProblem, noise: NoiseSpec) -> tuple[int, ...]:
 
     On the others (same x - F, same v; at rest for "none", whose fresh own state would
     lead a moving neighbour) the fleet stays in exact consensus motion without
-    measurement noise: no need to simulate them.
+    measurement noise (the common velocity decaying at the rate k3): no need to
+    simulate them.
     """
     y0_all = problem.x0 - problem.offsets
     v0_all = problem.v0
@@ -176,6 +177,7 @@ def build_plan(problem: SimProblem, options: SimOptions, axes: tuple[int, ...]) 
         A
         and matched
         and instant.kind == "zero"
+        and problem.k3 == 0.0
         and not sampled
         and z_const is not None
         and not noisy
@@ -192,7 +194,7 @@ def build_plan(problem: SimProblem, options: SimOptions, axes: tuple[int, ...]) 
         and not sampled
     ):
         ff = _fast_forward_plan(problem, hist + (block if fast is None else fast.block), z_const)
-    path = _path(A, sampled, instant.kind, fast)
+    path = _path(A, sampled, instant.kind, fast, problem.k3 != 0.0)
     return SimPlan(
         problem=problem,
         options=options,
@@ -299,17 +301,21 @@ def _fast_forward_plan(problem: SimProblem, window: int, z: float) -> FastForwar
     return FastForwardPlan(tol=_FF_TOL * scale, window=window, z=z)
 
 
-def _path(n_axes: int, sampled: bool, p_kind: str, fast: FastPlan | None) -> str:
-    """The name of the integration path (in ``SimResult.method``)."""
+def _path(n_axes: int, sampled: bool, p_kind: str, fast: FastPlan | None,
+          damped: bool = False) -> str:
+    """The name of the integration path (in ``SimResult.method``). ``damped`` (k3 > 0):
+    the own velocity is a fresh term of the law, which the paths for delayed terms only
+    (``sampled-held``, ``blocked-exact``) do not have; it takes the paths of a fresh own
+    state, where it joins the 2x2 exponential's damping (``blocked-expm-scan``)."""
     if n_axes == 0:
         return "analytic"
     if sampled:
-        return "sampled-held" if p_kind == "zero" else "sampled-loop"
-    if p_kind == "zero":
+        return "sampled-held" if p_kind == "zero" and not damped else "sampled-loop"
+    if p_kind == "zero" and not damped:
         if fast is None:
             return "blocked-exact"
         return "blocked-exact-lifted" if fast.lifted else "blocked-exact-fast"
-    if p_kind == "diag":
+    if p_kind in ("zero", "diag"):
         return "blocked-expm-scan"
     return "rk4-loop"
 

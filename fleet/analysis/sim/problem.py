@@ -58,6 +58,8 @@ class SimProblem:
     ``adjacency[i, j] = a_ij > 0``: robot i uses robot j's state, with delay
     ``delays[i, j]`` (seconds; ignored where there is no link). ``x0``, ``v0``,
     ``offsets`` are (n, 2): start position, start velocity, formation offset F_i.
+    ``k3`` (1/s, >= 0) is the law's absolute velocity damping ``-k3 v_i`` (the own
+    velocity, undelayed, not scaled by zeta; 0: the paper's system).
     Arrays are copied to read-only float64 on construction; bad input raises
     :class:`~fleet.errors.SimulationError`.
     """
@@ -71,6 +73,7 @@ class SimProblem:
     v0: FloatArray
     offsets: FloatArray
     self_delay: SelfDelay = "matched"
+    k3: float = 0.0
 
     def __post_init__(self) -> None:
         ids = tuple(str(i) for i in self.ids)
@@ -89,11 +92,13 @@ class SimProblem:
         delays = np.where(link, raw, 0.0)
         if not np.all(np.isfinite(delays)) or np.any(delays < 0):
             raise SimulationError("delays: every linked delay must be a finite number >= 0")
-        for name in ("k1", "k2"):
+        for name in ("k1", "k2", "k3"):
             value = getattr(self, name)
             if not finite_number(value):
                 raise SimulationError(f"{name}: must be a finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
+        if self.k3 < 0:
+            raise SimulationError(f"k3: must be >= 0 (0: the paper's law), got {self.k3!r}")
         if self.self_delay not in ("matched", "none"):
             raise SimulationError(
                 f"self_delay: must be 'matched' or 'none', got {self.self_delay!r}"
@@ -143,6 +148,7 @@ class SimProblem:
             v0=np.array([tuple(r.start_vel) for r in robots], dtype=np.float64).reshape(n, 2),
             offsets=np.array([tuple(r.offset) for r in robots], dtype=np.float64).reshape(n, 2),
             self_delay=self_delay if self_delay is not None else cfg.fleet.self_delay,
+            k3=float(cfg.gains.k3),
         )
 
 
