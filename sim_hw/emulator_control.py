@@ -15,7 +15,8 @@ A device is named by its robot id and ``"device": "motor"`` (the motor board) or
   (a robot lists the devices it has emulated), where ``DEV`` is ``{"path": the stable
   device path, "pty": the /dev/pts/N behind it or null while unplugged, "plugged":
   bool, "frozen": bool, "garbage_every": N, "sent": n, "dropped": n, "corrupted": n}``
-  plus, for a board, ``"watchdog_tripped"`` and ``"estopped"``, and for a tag,
+  plus, for a board, ``"watchdog_tripped"``, ``"estopped"`` and
+  ``"reversed_encoders"`` (the wheels' numbers), and for a tag,
   ``"requests"``.
 - ``{"cmd": "unplug", "robot": ID, "device": D}``: the pty goes away and the device
   path with it, as when the USB cable is pulled (a board keeps running, so its
@@ -28,6 +29,12 @@ A device is named by its robot id and ``"device": "motor"`` (the motor board) or
   it for a valid one (:class:`~sim_hw.uwb_tag.AnswerFaults`,
   :class:`~sim_hw.motor_board.OutputFaults`); ``"every": 1`` is nothing but garbage,
   ``0`` stops it. Any other byte faults set on the device are replaced.
+- ``{"cmd": "reverse", "robot": ID, "device": "motor", "wheels": [N, ...]}``: from now on
+  the encoders of wheels ``N`` (0, 1, 2: the board's M1, M2, M3) count backwards, as
+  an encoder with its A and B channels swapped does; each count goes on from where it
+  was (:meth:`~sim_hw.motor_board.EmulatedMotorBoard.reverse_encoders`). The wheels
+  still turn as commanded. ``"wheels": []`` puts every encoder the right way round;
+  the list replaces the one before. Only a motor board has encoders.
 
 Every command but ``list`` replies like ``list`` with the one device it touched, and is
 idempotent (unplugging an unplugged board changes nothing). A bad request gets
@@ -76,13 +83,15 @@ __all__ = [
 
 CONTROL_FILE_KEY = "emulator_control"
 DEVICES = ("motor", "uwb")
-_DEVICE_COMMANDS = ("unplug", "replug", "freeze", "thaw", "garbage")
+_DEVICE_COMMANDS = ("unplug", "replug", "freeze", "thaw", "garbage", "reverse")
 _DEVICE_KEYS = frozenset({"cmd", "robot", "device"})
 _KEYS: dict[str, frozenset[str]] = {
     "list": frozenset({"cmd"}),
-    **{c: _DEVICE_KEYS for c in _DEVICE_COMMANDS if c != "garbage"},
+    **{c: _DEVICE_KEYS for c in _DEVICE_COMMANDS if c not in ("garbage", "reverse")},
     "garbage": _DEVICE_KEYS | {"every"},
+    "reverse": _DEVICE_KEYS | {"wheels"},
 }
+_WHEELS = (0, 1, 2)
 # Far beyond any use (1 in a million); keeps the counter arithmetic of the faults sane.
 _MAX_EVERY = 1_000_000
 
@@ -125,6 +134,8 @@ class EmulatorControlServer(JsonLinesServer):
                     f"{short(every)}; 1 corrupts every answer"
                 )
             self._garbage(device, every)
+        elif cmd == "reverse":
+            self._reverse(robot, device, request.get("wheels"))
         else:
             try:
                 getattr(device, cmd)()
@@ -179,6 +190,24 @@ class EmulatorControlServer(JsonLinesServer):
         return robot, kind, device
 
     @staticmethod
+    def _reverse(robot: str, device: Device, wheels: object) -> None:
+        if not isinstance(device, EmulatedMotorBoard):
+            raise RequestError(
+                f'reverse: robot {robot}\'s tag has no encoders; give "device": "motor"'
+            )
+        if not isinstance(wheels, list) or not all(
+            isinstance(w, int) and not isinstance(w, bool) and w in _WHEELS for w in wheels
+        ):
+            raise RequestError(
+                f"reverse: wheels must be a list of wheel numbers 0, 1, 2, got "
+                f"{short(wheels)}; [] puts every encoder the right way round"
+            )
+        try:
+            device.reverse_encoders(wheels)
+        except RuntimeError as exc:  # the board's thread is gone (emulator stopping)
+            raise RequestError(f"reverse {robot} motor: {exc}") from None
+
+    @staticmethod
     def _garbage(device: Device, every: int) -> None:
         if isinstance(device, EmulatedMotorBoard):
             device.output_faults = replace(device.output_faults, corrupt_every=every)
@@ -199,6 +228,7 @@ class EmulatorControlServer(JsonLinesServer):
                 "corrupted": device.frames_corrupted,
                 "watchdog_tripped": device.watchdog_tripped,
                 "estopped": device.estopped,
+                "reversed_encoders": sorted(device.reversed_encoders),
             }
         else:
             out |= {
@@ -250,7 +280,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sim_hw.emulator_control",
         description="Show the emulated boards and tags of a running fleet emulate, and "
-        "inject their faults: unplug/replug, freeze/thaw, garbage output.",
+        "inject their faults: unplug/replug, freeze/thaw, garbage output, reversed "
+        "encoders.",
     )
     _add_target_options(parser, None)
     sub = parser.add_subparsers(dest="cmd", metavar="COMMAND", required=True)
@@ -274,6 +305,13 @@ def _parser() -> argparse.ArgumentParser:
     how.add_argument("--every", type=int, metavar="N",
                      help="corrupt every N-th answer (1: all of them)")
     how.add_argument("--off", action="store_true", help="stop corrupting")
+    p = command("reverse", "a board's encoders counting backwards (A and B swapped)")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--wheel", type=int, action="append", choices=_WHEELS, metavar="N",
+                       help="reverse wheel N's encoder (0, 1, 2: M1, M2, M3; repeatable); "
+                       "the other wheels' are put the right way round")
+    which.add_argument("--off", action="store_true",
+                       help="every encoder the right way round again")
     return parser
 
 
@@ -283,6 +321,8 @@ def _request(args: argparse.Namespace) -> JsonObject:
     out: JsonObject = {"cmd": args.cmd, "robot": args.robot, "device": args.device}
     if args.cmd == "garbage":
         out["every"] = 0 if args.off else args.every
+    elif args.cmd == "reverse":
+        out["wheels"] = [] if args.off else sorted(set(args.wheel))
     return out
 
 
@@ -293,6 +333,9 @@ def _describe_line(robot: str, kind: str, dev: Mapping[str, Any]) -> str:
     every = dev.get("garbage_every") or 0
     if every:
         state += ", garbage " + ("on every answer" if every == 1 else f"1 in {every}")
+    reversed_ = dev.get("reversed_encoders") or []
+    if reversed_:
+        state += ", REVERSED encoder " + ", ".join(str(w) for w in reversed_)
     counts = f"sent {dev.get('sent', 0)}, corrupted {dev.get('corrupted', 0)}"
     return f"{robot} {kind}: {state}; {counts}; {dev.get('path')} -> {dev.get('pty') or '-'}"
 

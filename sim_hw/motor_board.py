@@ -31,7 +31,10 @@ split or delay outgoing frames, see :class:`OutputFaults`), :meth:`freeze` /
 timer runs), :meth:`unplug` / :meth:`replug` (the pty goes away; a new one is made
 and the stable symlink :attr:`path` is re-pointed; the board itself keeps running,
 so its watchdog trips while unplugged), :meth:`set_faults` (fault bits),
-:attr:`busy_configures` (answer the next N CONFIGUREs with ``BUSY``).
+:attr:`busy_configures` (answer the next N CONFIGUREs with ``BUSY``),
+:meth:`reverse_encoders` (an encoder wired backwards, its A and B channels swapped:
+it counts down while its wheel turns forwards, from the count it had, as a real
+counter would after a re-wiring; the wheel itself still turns as commanded).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Final
 
@@ -85,7 +89,13 @@ WATCHDOG_MS_RANGE: Final = (10, 0xFFFF)
 ENCODER_RATE_MAX_HZ: Final = 1000
 DEFAULT_WATCHDOG_MS: Final = 250
 _U32: Final = 0xFFFFFFFF
+_I32_HALF: Final = 1 << 31
 _FIRST_BOARD_TYPE: Final = 0x80
+
+
+def _int32(value: int) -> int:
+    """``value`` wrapped to a signed 32-bit counter, as the board's counters wrap."""
+    return (value + _I32_HALF) % (2 * _I32_HALF) - _I32_HALF
 
 
 def _corrupt(data: bytes) -> bytes:
@@ -170,6 +180,10 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
         self._encoder_due_ns = 0
         self._status_due_ns = 0
         self._rx_dropped_at_status = 0
+        # reversed encoders: report = sign * true + offset (int32 arithmetic), the offset
+        # chosen at each change so that the count goes on from where it was
+        self._reversed: frozenset[int] = frozenset()
+        self._tick_offsets = [0, 0, 0]
 
         self.frames_sent = self.frames_dropped = self.frames_corrupted = 0
         self.frames_received = 0
@@ -238,6 +252,20 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
         """Set the STATUS fault bits (a STATUS goes out if they changed)."""
         self._control("faults", Fault(faults))
 
+    def reverse_encoders(self, wheels: Iterable[int]) -> None:
+        """Report the encoders of ``wheels`` (0, 1, 2) reversed, the others the right way
+        round (an empty ``wheels`` restores every one). A wheel's count goes on from its
+        value at the change, without a jump."""
+        chosen = frozenset(int(w) for w in wheels)
+        if not chosen <= {0, 1, 2}:
+            raise ValueError(f"wheels must be among 0, 1, 2, got {sorted(chosen)}")
+        self._control("reverse", chosen)
+
+    @property
+    def reversed_encoders(self) -> frozenset[int]:
+        """The wheels whose encoders count backwards (:meth:`reverse_encoders`)."""
+        return self._reversed
+
     # -------------------------------------------------------------- serving
 
     def _run(self) -> None:
@@ -273,6 +301,15 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
             self._faults = arg
             if changed and not self._frozen.is_set():
                 self._send_status()
+        elif op == "reverse":
+            assert isinstance(arg, frozenset)
+            true = self.world.encoder_ticks(self.index)
+            for k in range(3):
+                if (k in arg) != (k in self._reversed):
+                    now = self._reported_tick(k, int(true[k]))
+                    sign = -1 if k in arg else 1
+                    self._tick_offsets[k] = _int32(now - sign * int(true[k]))
+            self._reversed = arg
 
     def _deadlines_ns(self) -> list[int]:
         deadlines: list[int] = []
@@ -401,7 +438,15 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
     def _send_encoder_report(self) -> None:
         ticks = self.world.encoder_ticks(self.index)
         sample_us = self._now_us()
+        if self._reversed or any(self._tick_offsets):
+            out = tuple(self._reported_tick(k, int(ticks[k])) for k in range(3))
+            self._emit(EncoderReport((out[0], out[1], out[2]), sample_us))
+            return
         self._emit(EncoderReport((int(ticks[0]), int(ticks[1]), int(ticks[2])), sample_us))
+
+    def _reported_tick(self, wheel: int, true: int) -> int:
+        sign = -1 if wheel in self._reversed else 1
+        return _int32(sign * true + self._tick_offsets[wheel])
 
     def _now_us(self) -> int:
         return (self.board_ns() // 1000) & _U32

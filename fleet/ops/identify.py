@@ -267,12 +267,15 @@ def check_fleet_idle(
     zconf: zenoh.Config,
     stop: threading.Event,
     listen_s: float = FLEET_CHECK_S,
+    *,
+    why: str = "identify drives the wheels itself",
 ) -> FleetCheck:
     """Listen ``listen_s`` on the fleet's prefix for any robot's State, pose, diag or
-    liveliness token; :class:`IdentifyRefusedError` when one is heard, or when the session
-    cannot be opened. In peer mode, a session that reaches no one opens fine and hears
-    nothing: that cannot be told from a stopped fleet (``zenoh_nodes`` says how many
-    Zenoh nodes it reached)."""
+    liveliness token; :class:`IdentifyRefusedError` when one is heard (its message ends
+    with ``why``, the reason the fleet must be stopped), or when the session cannot be
+    opened. In peer mode, a session that reaches no one opens fine and hears nothing:
+    that cannot be told from a stopped fleet (``zenoh_nodes`` says how many Zenoh nodes
+    it reached)."""
     try:
         session = zenoh.open(zconf)
     except zenoh.ZError as exc:
@@ -310,7 +313,7 @@ def check_fleet_idle(
         raise IdentifyRefusedError(
             f"{'robot' if len(running) == 1 else 'robots'} {which} of fleet "
             f"{cfg.key_prefix} {'is' if len(running) == 1 else 'are'} running (heard on "
-            "Zenoh); stop the fleet first: identify drives the wheels itself"
+            f"Zenoh); stop the fleet first: {why}"
         )
     return FleetCheck(True, (), time.monotonic() - started, nodes, mode, interrupted)
 
