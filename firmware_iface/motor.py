@@ -13,7 +13,12 @@ Requests (:meth:`~MotorBoard.configure`, :meth:`~MotorBoard.info`,
 :meth:`~MotorBoard.heartbeat`) are serialised, one outstanding at a time, and matched
 as section 4 says: ACK and NACK by the echoed ``seq``, INFO and STATUS by type,
 TIMESYNC_RESPONSE by ``ts1``. Each attempt waits ``timeout_s``; a timed-out attempt,
-or a NACK ``BUSY``, is retried ``retries`` times with a new ``seq``.
+or a NACK ``BUSY``, is retried ``retries`` times with a new ``seq``; an ACK or NACK
+that echoes an earlier attempt's ``seq`` of the same request still answers it. A request
+given a :class:`~firmware_iface.patience.Patience` retries instead with growing timeouts
+until its total is spent, and rides through a port being reopened meanwhile: for a board
+that answers late (booting, or an emulator on a busy computer), and for the e-stop,
+which must not hang on the one short reply it may have just missed.
 :meth:`~MotorBoard.set_wheel_speeds` is fire-and-forget: the board only answers a
 refused setpoint (see :meth:`~MotorBoard.nack_for`).
 
@@ -42,7 +47,7 @@ import select
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from types import TracebackType
 from typing import Any, Final, Generic, Self, TypeVar, cast
 
@@ -75,6 +80,7 @@ from firmware_iface.motor_messages import (
     TimeSyncResponse,
     from_frame,
 )
+from firmware_iface.patience import AttemptClock, Patience
 from firmware_iface.threads import ThreadRunner, stop_all
 
 __all__ = ["BAUDRATE", "MotorBoard", "Received", "TimeSync"]
@@ -118,6 +124,8 @@ class _Pending:
     ts1: int | None = None
     seq: int = -1
     reply: Received[Message] | None = None
+    # every attempt's seq: a late ACK of an earlier attempt answers the request too
+    seqs: set[int] = field(default_factory=set)
 
 
 class MotorBoard:
@@ -385,6 +393,7 @@ class MotorBoard:
                 # Before the write: the reply may be decoded before write() returns.
                 with self._cond:
                     pending.seq = seq
+                    pending.seqs.add(seq)
                     self._pending = pending
             try:
                 _write(port, data)
@@ -408,10 +417,18 @@ class MotorBoard:
         return self.send(Setpoint(speeds))
 
     def request(
-        self, make: Callable[[], Message], reply_type: int | None, *, ts1: bool = False
+        self,
+        make: Callable[[], Message],
+        reply_type: int | None,
+        *,
+        ts1: bool = False,
+        patience: Patience | None = None,
     ) -> Received[Message]:
         """Send ``make()`` and wait for its reply: an ACK/NACK echoing its ``seq``, or a
-        message of ``reply_type``. Retries with a fresh message and ``seq``."""
+        message of ``reply_type``. Retries with a fresh message and ``seq``: ``retries``
+        times at ``timeout_s``, or with ``patience`` as long as it says (module doc)."""
+        if patience is not None:
+            return self._request_patiently(make, reply_type, ts1, patience)
         name = "request"
         with self._request_lock:
             attempts = 1 + self.retries
@@ -421,7 +438,7 @@ class MotorBoard:
                 pending = _Pending(reply_type)
                 if ts1 and isinstance(message, TimeSyncRequest):
                     pending.ts1 = message.ts1
-                reply = self._attempt(message, pending)
+                reply = self._attempt(message, pending, self.timeout_s)
                 if reply is None:
                     if self._closed.is_set():
                         raise DeviceError(f"{self.url}: the client was closed during {name}")
@@ -441,34 +458,114 @@ class MotorBoard:
             f"({attempts} attempts); is the board powered and connected?"
         )
 
-    def _attempt(self, message: Message, pending: _Pending) -> Received[Message] | None:
+    def _request_patiently(
+        self, make: Callable[[], Message], reply_type: int | None, ts1: bool, patience: Patience
+    ) -> Received[Message]:
+        """:meth:`request` with growing timeouts (:mod:`firmware_iface.patience`). One
+        pending request over every attempt, so a reply to any of them is taken, also one
+        that arrives between two."""
+        name = "request"
+        clock = patience.clock(self.timeout_s)
+        pending = _Pending(reply_type)
+        unsent = ""
+        with self._request_lock:
+            try:
+                for timeout in clock:
+                    message = make()
+                    name = message.TYPE.name
+                    if ts1 and isinstance(message, TimeSyncRequest):
+                        pending.ts1 = message.ts1
+                    try:
+                        self._send_frame(message.TYPE, message.pack(), pending)
+                    except DeviceError as exc:
+                        if self._closed.is_set():
+                            raise
+                        # reopening (unplugged, replugged): wait for the port, try again
+                        unsent = str(exc)
+                        self._wait_connected(clock, timeout)
+                        continue
+                    reply = self._wait_reply(pending, clock, timeout)
+                    if reply is None:
+                        if self._closed.is_set():
+                            raise DeviceError(f"{self.url}: the client was closed during {name}")
+                        continue
+                    nack = reply.message
+                    if isinstance(nack, Nack):
+                        if nack.code == NackCode.BUSY:
+                            pending.reply = None
+                            continue
+                        raise MotorNackError(
+                            f"{self.url}: the board refused {name}: {_code_name(nack.code)}",
+                            int(nack.code),
+                        )
+                    return reply
+            finally:
+                with self._cond:
+                    self._pending = None
+        what = "stopped waiting (asked to stop) for" if clock.cancelled else "no reply to"
+        raise DeviceTimeoutError(
+            f"{self.url}: {what} {name} after {clock.describe()}"
+            + (f" (the port was away: {unsent})" if unsent and not pending.seqs else "")
+            + ". Is the board powered and connected, or the computer too busy to serve it?"
+        )
+
+    def _wait_reply(
+        self, pending: _Pending, clock: AttemptClock, timeout_s: float
+    ) -> Received[Message] | None:
+        cancel = clock.patience.cancel
+        end = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                if pending.reply is not None or self._closed.is_set():
+                    return pending.reply
+                left = end - time.monotonic()
+                if left <= 0 or (cancel is not None and cancel.is_set()):
+                    return None
+                # a slice, so that a cancel (which does not notify us) is seen soon
+                self._cond.wait(min(left, 0.1) if cancel is not None else left)
+
+    def _wait_connected(self, clock: AttemptClock, timeout_s: float) -> None:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not clock.cancelled:
+            if self.wait_connected(min(0.1, max(0.0, end - time.monotonic()))):
+                return
+
+    def _attempt(
+        self, message: Message, pending: _Pending, timeout_s: float
+    ) -> Received[Message] | None:
         try:
             self._send_frame(message.TYPE, message.pack(), pending)
             with self._cond:
                 self._cond.wait_for(
-                    lambda: pending.reply is not None or self._closed.is_set(), self.timeout_s
+                    lambda: pending.reply is not None or self._closed.is_set(), timeout_s
                 )
         finally:
             with self._cond:
                 self._pending = None
         return pending.reply
 
-    def configure(self, watchdog_ms: int, encoder_rate_hz: int) -> None:
+    def configure(
+        self, watchdog_ms: int, encoder_rate_hz: int, *, patience: Patience | None = None
+    ) -> None:
         """Set the watchdog period and the encoder report rate (0 = no reports)."""
-        self.request(lambda: Configure(watchdog_ms, encoder_rate_hz), MsgType.ACK)
+        self.request(lambda: Configure(watchdog_ms, encoder_rate_hz), MsgType.ACK,
+                     patience=patience)
 
-    def info(self) -> Info:
-        reply = self.request(InfoRequest, MsgType.INFO).message
+    def info(self, *, patience: Patience | None = None) -> Info:
+        reply = self.request(InfoRequest, MsgType.INFO, patience=patience).message
         assert isinstance(reply, Info)
         return reply
 
-    def estop(self, engage: bool) -> None:
+    def estop(self, engage: bool, *, patience: Patience | None = None) -> None:
+        """Engage (or release) the e-stop, waiting for the board's ACK; with
+        ``patience`` the ESTOP frame is sent again at every attempt until one is
+        acknowledged or the total is spent."""
         action = EstopAction.ENGAGE if engage else EstopAction.RELEASE
-        self.request(lambda: Estop(action), MsgType.ACK)
+        self.request(lambda: Estop(action), MsgType.ACK, patience=patience)
 
-    def heartbeat(self) -> Status:
+    def heartbeat(self, *, patience: Patience | None = None) -> Status:
         """Feed the watchdog and wait for the STATUS it asks for."""
-        reply = self.request(Heartbeat, MsgType.STATUS).message
+        reply = self.request(Heartbeat, MsgType.STATUS, patience=patience).message
         assert isinstance(reply, Status)
         return reply
 
@@ -590,7 +687,11 @@ class MotorBoard:
         rec: Received[Message] = Received(message, frame.seq, self._epoch_us + raw, host_ns)
         pending = self._pending
         if isinstance(message, Ack | Nack):
-            if pending is not None and pending.reply is None and message.acked_seq == pending.seq:
+            if (
+                pending is not None
+                and pending.reply is None
+                and (message.acked_seq == pending.seq or message.acked_seq in pending.seqs)
+            ):
                 pending.reply = rec
                 return None
             if isinstance(message, Ack):

@@ -5,6 +5,8 @@
 and no CRC, so a reader cannot resynchronise inside a stream; it knows from the command
 how many TLVs the answer has, and relies on flushing the line before each request and
 on timeouts. :class:`UwbPoller` polls a tag on a thread of its own.
+:meth:`UwbTag.wait_ready` waits for a tag that answers late (a busy computer, a tag
+still starting) with growing timeouts up to a total (:mod:`firmware_iface.patience`).
 
 Exceptions (all from :mod:`firmware_iface.errors`)::
 
@@ -32,9 +34,11 @@ from firmware_iface.errors import (
     PORT_ERRORS,
     DeviceError,
     DeviceTimeoutError,
+    FirmwareError,
     ProtocolError,
     UwbError,
 )
+from firmware_iface.patience import Patience
 from firmware_iface.threads import ThreadRunner
 from firmware_iface.uwb_tlv import (
     AnchorRange,
@@ -171,15 +175,18 @@ class UwbTag:
 
     # -- requests
 
-    def request(self, command: int, value: bytes = b"") -> Response:
-        """Send one TLV request and return the decoded answer, whatever its status."""
+    def request(
+        self, command: int, value: bytes = b"", *, timeout_s: float | None = None
+    ) -> Response:
+        """Send one TLV request and return the decoded answer, whatever its status;
+        ``timeout_s`` overrides the client's for this request."""
         frame = encode_tlv(command, value)
         with self._lock:
             if self._closed.is_set():
                 raise DeviceError(f"{self.url}: the UWB tag client is closed")
             port = self._open()
             try:
-                return self._exchange(port, command, frame)
+                return self._exchange(port, command, frame, timeout_s or self.timeout_s)
             except PORT_ERRORS as exc:
                 if isinstance(exc, serial.SerialTimeoutException):
                     raise DeviceTimeoutError(
@@ -192,11 +199,11 @@ class UwbTag:
                     f"{exc}; check the cable"
                 ) from exc
 
-    def _exchange(self, port: Any, command: int, frame: bytes) -> Response:
+    def _exchange(self, port: Any, command: int, frame: bytes, timeout_s: float) -> Response:
         # A late answer to an earlier, timed-out request would be misread as this one's.
         port.reset_input_buffer()
         port.write(frame)
-        deadline = time.monotonic() + self.timeout_s
+        deadline = time.monotonic() + timeout_s
         buffer = bytearray()
         while True:
             try:
@@ -213,7 +220,7 @@ class UwbTag:
                 got = f"{len(buffer)} byte(s) {buffer.hex(' ')}" if buffer else "nothing"
                 raise DeviceTimeoutError(
                     f"{self.url}: no complete answer to {_command_name(command)} within "
-                    f"{self.timeout_s:.2f} s (got {got}); is the tag powered and in "
+                    f"{timeout_s:.2f} s (got {got}); is the tag powered and in "
                     "UART generic (TLV) mode?"
                 )
             buffer += port.read(max(1, port.in_waiting))
@@ -231,6 +238,39 @@ class UwbTag:
     def pos_get(self) -> Position:
         """The tag's last computed position."""
         return position_from(self._checked(TlvType.CMD_POS_GET))
+
+    def wait_ready(self, patience: Patience) -> Position | None:
+        """Ask for the position until the tag answers, with growing timeouts up to
+        ``patience.total_s`` (:mod:`firmware_iface.patience`): the position, or None when
+        the tag answered without one (an error status: it has no fix yet). A port that
+        cannot be opened yet, a garbled or a missing answer are tried again;
+        :class:`DeviceTimeoutError` (naming the port, the attempts and what to check)
+        once the total is spent or the wait cancelled."""
+        clock = patience.clock(self.timeout_s)
+        last: FirmwareError | None = None
+        for timeout in clock:
+            started = time.monotonic()
+            try:
+                response = self.request(TlvType.CMD_POS_GET, timeout_s=timeout)
+            except (DeviceTimeoutError, ProtocolError) as exc:
+                last = exc
+                continue
+            except DeviceError as exc:
+                if self._closed.is_set():
+                    raise
+                last = exc  # not there (yet): wait this attempt out, then open it again
+                clock.wait(self._closed, timeout - (time.monotonic() - started))
+                continue
+            if response.status != ErrorCode.OK:
+                return None
+            return position_from(response)
+        what = "stopped waiting (asked to stop) for" if clock.cancelled else "no answer from"
+        raise DeviceTimeoutError(
+            f"{self.url}: {what} the UWB tag after {clock.describe()}"
+            + ("" if last is None else f" (last: {str(last).removeprefix(self.url + ': ')})")
+            + ". Is the tag powered, in UART generic (TLV) mode, or the computer too busy "
+            "to serve it?"
+        )
 
     def loc_get(self) -> LocationReport:
         """The tag's last position and the ranges it was computed from."""

@@ -219,6 +219,16 @@ def _add_agent(sub: Any) -> None:
         "normal scheduling",
     )
     ag.add_argument(
+        "--device-wait",
+        type=positive(float),
+        default=5.0,  # fleet.runtime.devices.DEVICE_WAIT_S, not imported here
+        metavar="SECONDS",
+        help="at the start, wait up to this long for a motor board or UWB tag that does not "
+        "answer at once, with growing timeouts (default 5; a busy computer's emulator can "
+        "answer seconds late); a board still silent then is an error (its e-stop still "
+        "sent), a silent tag holds the robot until it answers",
+    )
+    ag.add_argument(
         "--shared-session",
         action="store_true",
         help="several robots: one Zenoh session for all of them (listening on every "
@@ -481,6 +491,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
             release_estop=args.release_estop,
             log_path=p.log,
             rt_priority=args.rt_priority,
+            device_wait_s=args.device_wait,
         )
         for rid, p in plan.items()
     ]
@@ -508,7 +519,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
         print(
             f"fleet agent {agent.robot_id}: stopped after {st.loops} loops, {st.overruns} "
             f"overruns, {st.safety_stops} safety stops, {st.published} states published"
-            + (", e-stop engaged" if st.estop_engaged else ""),
+            + (", e-stop engaged" if st.estop_engaged else "")
+            + (", e-stop sent but NOT confirmed by the board" if st.estop_unconfirmed else ""),
             file=sys.stderr,
         )
     return EXIT_OK

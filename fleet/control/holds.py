@@ -22,6 +22,10 @@ The agent checks, each tick and in this order (the first that holds wins):
 
 A robot is *ready* (its States say so) when nothing of 1-3 holds it. The functions here
 are pure: the agent gathers their inputs (:mod:`fleet.runtime.loop`).
+
+:func:`describe` puts a reason into words for people (the agent's log, its diag's
+``safety.why``, the demo's and ``fleet monitor``'s tables, the demo's summary): what the
+robot waits for, and for a device what to check.
 """
 
 from __future__ import annotations
@@ -32,10 +36,13 @@ from typing import Final
 from fleet.config import SafetySection
 from fleet.control.control_step import NO_POSITION
 
+MARGIN: Final = "margin"  # the prefix of every reason of the arming check
+
 __all__ = [
     "CLOCK_SYNC",
     "ESTOP",
     "FUTURE_TOL_S",
+    "MARGIN",
     "MOTOR_LOST",
     "MOTOR_STALE",
     "NEIGHBOUR_GONE",
@@ -43,6 +50,7 @@ __all__ = [
     "STARTING",
     "UWB_STALE",
     "WAITING_FOR_FLEET",
+    "describe",
     "motor_hold",
     "sensing_hold",
 ]
@@ -112,3 +120,46 @@ def sensing_hold(
         if s[0] - now > FUTURE_TOL_S:
             return f"{CLOCK_SYNC}:{j}"
     return ""
+
+
+def describe(reason: str, safety: SafetySection | None = None) -> str:
+    """``reason`` (a hold reason of this module, with its ``:detail``) in words; ``""``
+    for ``""`` (driving). ``safety`` puts the robot's own limits into the words; an
+    unknown reason is returned as it is."""
+    if not reason:
+        return ""
+    key, _, detail = reason.partition(":")
+
+    def last(name: str) -> str:
+        """``in the last 0.5 s`` with the robot's limit, else ``lately``."""
+        return "lately" if safety is None else f"in the last {getattr(safety, name):g} s"
+
+    if key == MOTOR_LOST:
+        return "the motor board's link is lost (unplugged, or it stopped answering)"
+    if key == ESTOP:
+        return ("the motor board's e-stop is engaged (an operator releases it: "
+                "fleet agent --release-estop)")
+    if key == MOTOR_STALE:
+        return f"no encoder reports from the motor board {last('motor_stale_s')}"
+    if key == NO_POSITION:
+        return "no position from the tag yet"
+    if key == UWB_STALE:
+        return f"no position from the tag {last('uwb_stale_s')}"
+    if key == CLOCK_SYNC:
+        return f"the clock offset of {detail or 'a neighbour'} is not known yet (or impossible)"
+    if key == NEIGHBOUR_GONE:
+        return f"neighbour {detail or '?'} is gone (its agent stopped or crashed)"
+    if key == NEIGHBOUR_STALE:
+        return f"neighbour {detail or '?'} stale: no State {last('neighbour_stale_s')}"
+    if key == MARGIN:
+        if detail.startswith("no verdict"):
+            return "waiting for the delay-margin verdict (arming = strict)"
+        if detail.startswith("unmeasured"):
+            link = detail.removeprefix("unmeasured").strip()
+            return f"held by the delay margin (arming = strict): link {link} not measured yet"
+        return f"held by the delay margin (arming = strict): {detail.removeprefix('lost').strip()}"
+    if key == WAITING_FOR_FLEET:
+        return f"waiting for the fleet: {detail or 'a robot'} not ready"
+    if key == STARTING:
+        return "the fleet is ready: waiting for the start it agreed on"
+    return reason

@@ -11,7 +11,8 @@ The agent publishes one diag message a second (a msgpack map, like the State)::
      "processing_ms": {"p50", "p99", "max", "n"},
      "margin": {"arming", "stable", "delay_scale_margin", "reason", "verdicts"},
      "drops": {"<reason>": n, ...},
-     "safety": {"driving": bool, "reason": str, "stops": n,
+     "safety": {"driving": bool, "reason": str, "why": str, "for_s": s, "drove": bool,
+                "drove_after_s": s, "held_s": {"<reason>": s, ...}, "stops": n,
                 "reasons": {...}, "actions": {"fence": n, "separation": n, ...}},
      "uwb": {"fixes", "rejected", "age_ms"}, "motor": {"reconnects", "errors", "age_ms"}}
 
@@ -26,6 +27,14 @@ publish-to-receipt on the receiver's clock after the clock offset is applied; ``
 is ``age_max_ms`` plus the step time's p99, the link's effective delay for the online
 verdict (``margin``: :mod:`fleet.runtime.arming`). ``processing_ms`` is the step time, sensing
 to wheel command, over the last 10 s.
+
+``safety``: ``reason`` is why the robot holds now (a code of :mod:`fleet.control.holds`,
+``""`` while it drives) and ``why`` the same in words, with what the agent knows beside
+it (which robots the fleet waits for, the tag's failed polls); ``for_s`` how long that
+reason has held (null while driving); ``drove`` whether it has driven at all since its
+loop began, ``drove_after_s`` when it first did; ``held_s`` the seconds held by reason
+(the part before ``:``) since the loop began, the start's wait included, while
+``reasons`` counts only the holds that began while it drove, and ``stops`` those holds.
 Values that were never measured are ``None``.
 """
 

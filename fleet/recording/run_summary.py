@@ -10,6 +10,9 @@ memory stays bounded) gathers:
   fleet's own cadence, so a gap means lost or late States, not a slow channel;
 * the recorder's own counts (metadata ``recorder``, written when it finishes, so
   absent from a torn file);
+* every robot's last diag's ``safety`` (``holds``): whether it was driving at the end,
+  and if not why, in words, whether it ever drove and how long it held by reason
+  (:mod:`fleet.net.diag`), so that a run whose robots never moved says why;
 * every robot's latest State (the robots' own estimates, from the exact wire bytes of
   ``raw/K`` where recorded, else the json channel) sampled on a common grid of
   :data:`GRID_HZ` over the recorder's receive time (``log_time``), each moved to the
@@ -44,6 +47,7 @@ from rich.text import Text
 
 from fleet.analysis.formation import FORMATION_TOL_M, VELOCITY_TOL_MPS, Trajectories, summarize
 from fleet.config import parse_config
+from fleet.control.holds import describe
 from fleet.errors import ConfigError
 from fleet.recording.mcap_layout import RAW_PREFIX
 from fleet.recording.mcap_read import McapScan, RecordingInfo, ReplayError, inspect_recording
@@ -64,6 +68,7 @@ GRID_HZ: Final = 20.0
 GAP_PERIODS: Final = 3.0
 MAX_EXTRAPOLATION_S: Final = 0.1
 _STATE_KEY: Final = re.compile(r"^(?P<prefix>.+)/(?P<id>[a-z0-9_-]{1,32})/state$")
+_DIAG_KEY: Final = re.compile(r"^(?P<prefix>.+)/(?P<id>[a-z0-9_-]{1,32})/diag$")
 _ROOM_MARGIN_M: Final = 0.3
 
 
@@ -116,6 +121,7 @@ class RecordingScan:
     traj: Trajectories | None  # robots that sent States, from the first row with all
     bad_states: int = 0
     grid_hz: float = GRID_HZ
+    safety: dict[str, dict[str, Any]] = field(default_factory=dict)  # last diag's, per robot
 
     def summary(self) -> dict[str, Any]:
         return _summary(self)
@@ -149,6 +155,41 @@ def _decode_state(data: bytes, raw: bool) -> tuple[str, float, float, float, flo
                for v in vals):
         return None
     return rid, float(vals[0]), float(vals[1]), float(vals[2]), float(vals[3])
+
+
+def _decode_safety(data: bytes, raw: bool, robot_id: str) -> dict[str, Any] | None:
+    """The ``safety`` map of a diag payload from ``robot_id`` (plain values only), or
+    None if it is not one."""
+    try:
+        obj = msgpack.unpackb(data, raw=False) if raw else json.loads(data)
+    except Exception:  # msgpack and json raise several unrelated types
+        return None
+    if not isinstance(obj, dict) or obj.get("id") != robot_id:
+        return None
+    safety = obj.get("safety")
+    return dict(safety) if isinstance(safety, dict) else None
+
+
+def _holds(safety: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Per robot with a diag: ``driving`` at its last diag, and if not, ``reason``,
+    ``why`` (in words), ``drove``; ``held_s``."""
+    out: dict[str, Any] = {}
+    for rid in sorted(safety):
+        s = safety[rid]
+        driving = s.get("driving") is True
+        reason = s.get("reason")
+        reason = reason if isinstance(reason, str) else ""
+        why = s.get("why")
+        why = why if isinstance(why, str) and why else describe(reason)
+        held = s.get("held_s")
+        out[rid] = {
+            "driving": driving,
+            "reason": None if driving else reason,
+            "why": None if driving else why,
+            "drove": s.get("drove") if isinstance(s.get("drove"), bool) else None,
+            "held_s": dict(held) if isinstance(held, dict) else None,
+        }
+    return out
 
 
 class _Resampler:
@@ -216,6 +257,8 @@ def scan_recording(path: str | os.PathLike[str], *, grid_hz: float = GRID_HZ) ->
     period_known = False
     # A channel id -> (is raw, robot id) for the State channels whose States are used.
     state_src: dict[int, tuple[bool, str] | None] = {}
+    diag_src: dict[int, tuple[bool, str] | None] = {}  # the same for the diag channels
+    safety: dict[str, dict[str, Any]] = {}
     with McapScan(info) as reader:
         for ch, msg in reader.messages():
             lt = msg.log_time
@@ -235,9 +278,15 @@ def scan_recording(path: str | os.PathLike[str], *, grid_hz: float = GRID_HZ) ->
                         stats.period_ns = period_ns
                 by_id[ch.id] = stats
                 state_src[ch.id] = _state_source(ch.topic, reader)
+                diag_src[ch.id] = _state_source(ch.topic, reader, _DIAG_KEY)
             stats.add(lt)
             src = state_src[ch.id]
             if src is None:
+                dsrc = diag_src[ch.id]
+                if dsrc is not None:
+                    got = _decode_safety(msg.data, *dsrc)
+                    if got is not None:
+                        safety[dsrc[1]] = got
                 continue
             decoded = _decode_state(msg.data, src[0])
             if decoded is None or decoded[0] != src[1]:
@@ -259,7 +308,7 @@ def scan_recording(path: str | os.PathLike[str], *, grid_hz: float = GRID_HZ) ->
     return RecordingScan(
         Path(path), info, truncated, read_error, metadata, channels, first_ns, last_ns,
         robots, robots_from, offsets, room, resampler.trajectories(with_states), bad_states,
-        grid_hz,
+        grid_hz, safety,
     )
 
 
@@ -270,12 +319,14 @@ def _period_ns(metadata: dict[str, dict[str, str]]) -> int | None:
     return None
 
 
-def _state_source(topic: str, reader: McapScan) -> tuple[bool, str] | None:
-    """Whether messages of ``topic`` are the States to use: the raw channel of a state
-    key, or its json channel when the key has no raw channel."""
+def _state_source(
+    topic: str, reader: McapScan, pattern: re.Pattern[str] = _STATE_KEY
+) -> tuple[bool, str] | None:
+    """Whether messages of ``topic`` are the States (``pattern``: or the diags) to use:
+    the raw channel of such a key, or its json channel when the key has no raw channel."""
     raw = topic.startswith(RAW_PREFIX)
     key = topic[len(RAW_PREFIX):] if raw else topic
-    m = _STATE_KEY.match(key)
+    m = pattern.match(key)
     if m is None:
         return None
     if not raw and any(c.topic == RAW_PREFIX + key for c in reader.channels.values()):
@@ -358,6 +409,8 @@ def _formation(scan: RecordingScan) -> dict[str, Any] | None:
         "initial_formation_error_m": _round(s.initial_error_m),
         "final_formation_error_m": _round(s.formation_error_m),
         "final_velocity_spread_mps": _round(s.velocity_spread_mps),
+        "centre_drift_mps": _round(s.centre_drift_mps),
+        "centre_travel_m": _round(s.centre_travel_m),
         "tolerance": {"formation_m": FORMATION_TOL_M, "velocity_mps": VELOCITY_TOL_MPS},
     }
 
@@ -399,6 +452,7 @@ def _summary(scan: RecordingScan) -> dict[str, Any]:
         "recorder": recorder,
         "bad_states": scan.bad_states,
         "formation": formation,
+        "holds": _holds(scan.safety),
     }
 
 
@@ -475,6 +529,10 @@ def render_summary(summary: dict[str, Any]) -> RenderableType:
             _fmt(c["max_gap_ms"], ".1f"),
             "—" if gaps is None else (f"[red]{gaps}[/]" if gaps else "0"),
         )
+    for rid, h in (s.get("holds") or {}).items():
+        if not h["driving"]:
+            never = "never drove: " if h["drove"] is False else "holding: "
+            head.add_row(rid, f"[yellow]{never}{h['why'] or h['reason'] or '?'}[/]")
     parts: list[RenderableType] = [head, table]
     if s["read_error"]:
         parts.append(Text(f"read error: {s['read_error']}", style="red"))

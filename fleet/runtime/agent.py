@@ -59,9 +59,16 @@ the cause is gone, except for the e-stop, which only an operator releases
 (``release_estop``). Every hold and guard action is logged and counted
 (:class:`~fleet.runtime.stats.AgentStats`, and the diag message).
 
+Start-up waits up to ``device_wait_s`` for a board or tag that answers late, saying so
+once a second (:mod:`fleet.runtime.devices`); until the robot first drives, its log says
+once a second what it waits for, and its diag how long it held by reason
+(:mod:`fleet.runtime.waiting`).
+
 Exit: on the stop event (Ctrl-C, SIGTERM) and on any unhandled error the board's e-stop
-is engaged; at the end of ``duration_s`` the wheels are only zeroed. A loop that hangs is
-stopped by the board's watchdog.
+is engaged, its frame sent again until the board acknowledges it or
+:data:`~fleet.runtime.devices.ESTOP_WAIT_S` has passed (``stats.estop_engaged`` or
+``estop_unconfirmed``); at the end of ``duration_s`` the wheels are only zeroed. A loop
+that hangs is stopped by the board's watchdog.
 """
 
 from __future__ import annotations
@@ -88,7 +95,15 @@ from fleet.net.survey import SurveyResponder
 from fleet.recording.agent_log import AgentLog, agent_metadata
 from fleet.runtime import gc_pauses
 from fleet.runtime.arming import MarginWatch
-from fleet.runtime.devices import check_estop, close_all, first_contact, stop_motor
+from fleet.runtime.devices import (
+    DEVICE_WAIT_S,
+    check_device_wait,
+    check_estop,
+    close_all,
+    first_contact,
+    stop_motor,
+    tag_contact,
+)
 from fleet.runtime.fleet_clock import FleetClock
 from fleet.runtime.loop import ControlLoop, LoopParts
 from fleet.runtime.peers import Peers
@@ -124,7 +139,10 @@ class Agent:
     docs/scaling.md). ``freeze_gc``: before the loop starts, put everything alive into
     the garbage collector's permanent generation (:mod:`fleet.runtime.gc_pauses`): a full
     collection then walks only what the run made, not the 12-17 ms of an agent's
-    start-up (docs/scaling.md).
+    start-up (docs/scaling.md). ``device_wait_s``: how long the start-up waits for a
+    motor board or tag that does not answer at once (:mod:`fleet.runtime.devices`: a
+    board that never answers is an error, with the e-stop still sent; a silent tag
+    holds the robot).
 
     What it holds for others to read: ``view``, the robot's part of the config;
     ``stats``; ``timing`` (:class:`~fleet.runtime.timing.TimingRecords`); ``peers``, the
@@ -147,8 +165,10 @@ class Agent:
         rt_priority: int = 0,
         states_at_tick: bool = False,
         freeze_gc: bool = True,
+        device_wait_s: float = DEVICE_WAIT_S,
     ) -> None:
         self.view = RobotView.of(cfg, robot_id)  # fail before any device
+        self.device_wait_s = check_device_wait(device_wait_s)
         robot = self.view.robot
         self.cfg = cfg
         self.robot_id = robot_id
@@ -225,7 +245,9 @@ class Agent:
         self.scheduling = thread_policy()
         try:
             motor = MotorBoard(self.motor_url)
-            info, status = first_contact(motor, self.view.rate_hz, self.robot_id, stop)
+            info, status = first_contact(
+                motor, self.view.rate_hz, self.robot_id, stop, self.device_wait_s
+            )
             if self.log_path is not None:
                 self.log = AgentLog(
                     self.log_path,
@@ -235,6 +257,7 @@ class Agent:
                 )
             check_estop(motor, status, self.robot_id, self.release_estop)
             tag = UwbTag(self.uwb_url)
+            tag_contact(tag, self.robot_id, stop, self.device_wait_s)
             poller = UwbPoller(tag, min(UWB_RATE_MAX_HZ, self.cfg.fleet.rate_hz)).start()
             bus = Bus(
                 self.cfg.key_prefix,
@@ -269,8 +292,10 @@ class Agent:
             helpers = [h for h in (self.peers.clock_sync, survey, self.margin) if h is not None]
             for helper in helpers:
                 helper.stop(wait=False)
-            if motor is not None and stop_motor(motor, estop, self.robot_id):
-                self.stats.estop_engaged = True
+            if motor is not None:
+                confirmed = stop_motor(motor, estop, self.robot_id)
+                self.stats.estop_engaged = confirmed
+                self.stats.estop_unconfirmed = estop and not confirmed
             self.stats.stopped = True
             close_all(
                 self.robot_id,
@@ -369,6 +394,11 @@ class Agent:
             "safety": {
                 "driving": not st.stopped,
                 "reason": st.stop_reason,
+                "why": st.stop_why,
+                "for_s": round(now - st.hold_since, 2) if st.stopped else None,
+                "drove": st.drove_after_s is not None,
+                "drove_after_s": None if st.drove_after_s is None else round(st.drove_after_s, 2),
+                "held_s": {k: round(v, 2) for k, v in st.held_s.items()},
                 "stops": st.safety_stops,
                 "reasons": dict(st.reasons),
                 "actions": dict(st.actions),

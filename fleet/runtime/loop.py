@@ -34,12 +34,15 @@ from firmware_iface.motor import MotorBoard, Received
 from firmware_iface.motor_messages import EncoderReport, Info
 from firmware_iface.uwb import Reading, UwbPoller
 from fleet.config import FleetConfig
-from fleet.control.control_step import ControlCore, TickInput, TickOutput
+from fleet.control.control_step import NO_POSITION, ControlCore, TickInput, TickOutput
 from fleet.control.estimator import PlanarEstimator
 from fleet.control.holds import (
     MOTOR_LOST,
+    NEIGHBOUR_STALE,
     STARTING,
+    UWB_STALE,
     WAITING_FOR_FLEET,
+    describe,
     motor_hold,
     sensing_hold,
 )
@@ -55,6 +58,7 @@ from fleet.runtime.fleet_clock import FleetClock
 from fleet.runtime.peers import Peers, Seen
 from fleet.runtime.stats import AgentStats
 from fleet.runtime.timing import TimingRecords
+from fleet.runtime.waiting import HoldBook, StartTalk, reason_key
 
 __all__ = [
     "DIAG_PERIOD_S",
@@ -93,6 +97,18 @@ class LoopParts:
     log: AgentLog | None  # every tick's inputs and outputs (fleet replay --check)
     diag: Callable[[float, int, dict[str, Any]], dict[str, Any]]  # (now, seq, extra) -> map
     scheduling: tuple[str, int]  # the loop thread's policy and priority
+
+
+# the UWB poller's failed polls by kind (firmware_iface.uwb.UwbPoller.errors), in words
+_POLL_FAILURES = {"timeout": "polls timed out", "protocol": "answers garbled",
+                  "device": "polls failed on the port", "tag": "polls refused by the tag"}
+
+
+def _few(ids: list[str], most: int = 6) -> str:
+    """``r1, r2, r3`` or ``r1, r2, r3, r4, r5, r6 and 10 more``."""
+    if len(ids) <= most:
+        return ", ".join(ids)
+    return f"{', '.join(ids[:most])} and {len(ids) - most} more"
 
 
 def _wrap_i32(delta: int) -> int:
@@ -181,6 +197,7 @@ class ControlLoop:
         self.seq = 0
         self.diag_seq = 0
         self.finished = False  # ran its whole duration (no e-stop at the end)
+        self.last_seen: dict[str, Seen] = {}  # the other robots as of the last step
         self.begin(time.monotonic(), None)
 
     def run(self, stop: threading.Event, duration_s: float | None) -> bool:
@@ -198,6 +215,9 @@ class ControlLoop:
         self.next_t = start
         self.next_diag = start + DIAG_PERIOD_S
         self.last_start: float | None = None
+        # what held the robot, from here on (diag), and what it waits for (log)
+        self.book = HoldBook(self.parts.stats, start)
+        self.talk = StartTalk(self.robot_id, start)
 
     def iterate(self, now: float) -> bool:
         """The step due at ``now`` and the diag when due, then :attr:`next_t` moved on;
@@ -367,10 +387,15 @@ class ControlLoop:
         out = self.core.tick(inp)
         if p.log is not None:
             p.log.write(inp, out, p.fleet_clock.ns())
+        held = "" if out.driving else out.reason
+        self.last_seen = seen
+        self.book.tick(now, held)
+        resumed = self.talk.done  # the first drive is the talk's to say
+        self.talk.tick(now, held, lambda: self.words(held, now))
         if not out.driving:
             self.hold(out.reason)
             return
-        if p.stats.stopped:
+        if p.stats.stopped and resumed:
             log.info("%s: driving", self.robot_id)
         p.stats.stopped = False
         p.stats.stop_reason = ""
@@ -437,6 +462,45 @@ class ControlLoop:
         log.info("%s: moving", self.robot_id)
         return ""
 
+    def words(self, reason: str, now: float) -> str:
+        """``reason`` in words (:func:`fleet.control.holds.describe`), with what the
+        loop knows beside it: which robots the fleet waits for, what the tag said."""
+        p = self.parts
+        key = reason_key(reason)
+        if key == WAITING_FOR_FLEET:
+            return self._fleet_words(now)
+        j = reason.partition(":")[2]
+        if key == NEIGHBOUR_STALE and j not in self.last_seen:
+            return f"waiting for neighbour {j}: not heard yet (no State from it)"
+        text = describe(reason, p.view.safety)
+        if key in (NO_POSITION, UWB_STALE) and p.poller.errors:
+            failed = ", ".join(f"{n} {_POLL_FAILURES.get(kind, kind)}"
+                               for kind, n in sorted(p.poller.errors.items()))
+            text += f" ({failed})"
+        return text
+
+    def _fleet_words(self, now: float) -> str:
+        """``waiting for the other robots: r3, r4 not heard yet; r2 not ready (3 of 3)``."""
+        p = self.parts
+        stale_s = p.view.safety.neighbour_stale_s
+        unheard: list[str] = []
+        unready: list[str] = []
+        for rid in p.cfg.robot_ids:
+            if rid == self.robot_id:
+                continue
+            got = self.last_seen.get(rid)
+            if got is None or now - got.rx_mono > stale_s:
+                unheard.append(rid)
+            elif not got.state.ready:
+                unready.append(rid)
+        parts = [f"{_few(ids)} {what}" for ids, what in
+                 ((unheard, "not heard yet"), (unready, "not ready")) if ids]
+        if not parts:
+            return describe(WAITING_FOR_FLEET)
+        n = len(unheard) + len(unready)
+        return (f"waiting for the other robots: {'; '.join(parts)} "
+                f"({n} of {len(p.cfg.robots) - 1})")
+
     def hold(self, reason: str) -> None:
         stats = self.parts.stats
         if not stats.stopped:
@@ -478,6 +542,7 @@ class ControlLoop:
                 "age_ms": None if enc is None else round((now - enc.host_ns / 1e9) * 1e3, 2),
             },
         }
+        p.stats.stop_why = self.words(p.stats.stop_reason, now) if p.stats.stopped else ""
         try:
             p.bus.publish_diag(encode_diag(p.diag(now, self.diag_seq, extra)))
         except zenoh.ZError as exc:

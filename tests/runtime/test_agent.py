@@ -663,8 +663,8 @@ def test_closing_goes_on_through_an_error_and_names_a_slow_step(
 @pytest.mark.timeout(60)
 def test_a_board_that_answers_late_is_waited_for(caplog: pytest.LogCaptureFixture) -> None:
     """A motor board silent for the first second and a half of its agent's start (a
-    board still booting; an emulator busy starting 32 robots) is waited for, with one
-    warning, and the robot then drives."""
+    board still booting; an emulator busy starting 32 robots) is waited for, said at
+    once and then once a second, and the robot then drives."""
     robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (1.5, 1.5))}
     with caplog.at_level("INFO", logger="fleet.runtime.devices"), _fleet(
         robots, before_start=lambda emu: emu.boards["r1"].freeze()
@@ -676,4 +676,4 @@ def test_a_board_that_answers_late_is_waited_for(caplog: pytest.LogCaptureFixtur
     messages = [r.getMessage() for r in caplog.records if r.getMessage().startswith("r1:")]
     waiting = [m for m in messages if "waiting up to 5 s" in m]
     assert len(waiting) == 1 and "no reply to CONFIGURE" in waiting[0], messages
-    assert "r1: the motor board answered" in messages
+    assert any(m.startswith("r1: the motor board answered after") for m in messages), messages
