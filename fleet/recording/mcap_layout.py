@@ -21,6 +21,10 @@ other key under the prefix)::
                      so Foxglove's 3D panel draws the formation
     /alive           liveliness: {"id", "alive"} when a robot's token comes or goes
 
+The live view (``fleet demo/monitor --foxglove``, ``fleet.ops.live_view``) publishes
+the same ``/poses``, ``/tf`` and per-key json topics to Foxglove over WebSocket, built
+by the same functions here, so that one Foxglove layout opens both.
+
 ``log_time`` is the receive time at the recorder (ns since the epoch: its wall clock at
 start, moved on by its monotonic clock, so a wall-clock step is no jump in the file);
 ``publish_time`` the sender's ``t_ns`` where the message has one (else log_time);
@@ -48,19 +52,26 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from typing import Any, Final
 
 __all__ = [
     "ALIVE_TOPIC",
     "JSON",
     "MSGPACK",
+    "POSES_PERIOD_S",
     "POSES_TOPIC",
+    "POSE_FRESH_S",
     "RAW_PREFIX",
     "SCHEMAS",
     "TF_TOPIC",
+    "WORLD_FRAME",
     "agent_topics",
+    "foxglove_time",
+    "frame_transforms",
     "json_bytes",
     "jsonable",
+    "poses_in_frame",
     "schema_for_key",
 ]
 
@@ -72,6 +83,8 @@ POSES_TOPIC: Final = "/poses"
 TF_TOPIC: Final = "/tf"
 ALIVE_TOPIC: Final = "/alive"
 WORLD_FRAME: Final = "world"
+POSES_PERIOD_S: Final = 0.1  # /poses and /tf: 10 Hz
+POSE_FRESH_S: Final = 1.0  # a robot unheard for longer is left out of /poses and /tf
 
 _NUM: Final = {"type": "number"}
 _INT: Final = {"type": "integer"}
@@ -235,6 +248,46 @@ def schema_for_key(key: str) -> str:
 def agent_topics(robot_id: str) -> tuple[str, str]:
     """The input and output topics of robot ``robot_id``'s agent log."""
     return f"agent/{robot_id}/input", f"agent/{robot_id}/output"
+
+
+def foxglove_time(t_ns: int) -> dict[str, int]:
+    """``t_ns`` (ns since the epoch) as Foxglove's ``{"sec", "nsec"}``."""
+    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+
+
+_IDENTITY: Final = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def poses_in_frame(t_ns: int, positions: Sequence[tuple[float, float]]) -> dict[str, Any]:
+    """The ``/poses`` message (``foxglove.PosesInFrame`` in :data:`WORLD_FRAME`): one pose
+    per robot at ``positions`` (x, y in m, z = 0, no rotation: the State has no heading,
+    and the agents hold theirs at 0)."""
+    return {
+        "timestamp": foxglove_time(t_ns),
+        "frame_id": WORLD_FRAME,
+        "poses": [
+            {"position": {"x": x, "y": y, "z": 0.0}, "orientation": dict(_IDENTITY)}
+            for x, y in positions
+        ],
+    }
+
+
+def frame_transforms(t_ns: int, positions: Mapping[str, tuple[float, float]]) -> dict[str, Any]:
+    """The ``/tf`` message (``foxglove.FrameTransforms``): ``world -> <id>`` for every
+    robot of ``positions`` (id -> x, y), so that a 3D panel follows each robot's frame."""
+    stamp = foxglove_time(t_ns)
+    return {
+        "transforms": [
+            {
+                "timestamp": dict(stamp),
+                "parent_frame_id": WORLD_FRAME,
+                "child_frame_id": rid,
+                "translation": {"x": x, "y": y, "z": 0.0},
+                "rotation": dict(_IDENTITY),
+            }
+            for rid, (x, y) in positions.items()
+        ]
+    }
 
 
 def schema_bytes(name: str) -> bytes:

@@ -49,11 +49,14 @@ from fleet.recording.mcap_layout import (
     ALIVE_TOPIC,
     JSON,
     MSGPACK,
+    POSE_FRESH_S,
+    POSES_PERIOD_S,
     POSES_TOPIC,
     RAW_PREFIX,
     TF_TOPIC,
-    WORLD_FRAME,
+    frame_transforms,
     json_bytes,
+    poses_in_frame,
     schema_for_key,
 )
 from fleet.recording.mcap_sink import (
@@ -72,8 +75,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 BATCH_S: Final = 0.02
-POSES_PERIOD_S: Final = 0.1
-POSE_FRESH_S: Final = 1.0  # a robot unheard for longer is left out of /poses and /tf
 MAX_QUEUE: Final = 200_000  # messages waiting for the writer: ~10 s of 16 robots at 1 kHz
 _UNDECODED: Final = "undecoded"
 
@@ -438,29 +439,9 @@ class Recorder:
             return
         sink = self._current()
         t = self.clock()
-        stamp = {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
-        quat = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-        poses = {
-            "timestamp": stamp,
-            "frame_id": WORLD_FRAME,
-            "poses": [
-                {"position": {"x": self._latest[r][0], "y": self._latest[r][1], "z": 0.0},
-                 "orientation": quat}
-                for r in robots
-            ],
-        }
-        tf = {
-            "transforms": [
-                {
-                    "timestamp": stamp,
-                    "parent_frame_id": WORLD_FRAME,
-                    "child_frame_id": r,
-                    "translation": {"x": self._latest[r][0], "y": self._latest[r][1], "z": 0.0},
-                    "rotation": quat,
-                }
-                for r in robots
-            ]
-        }
+        xy = {r: (self._latest[r][0], self._latest[r][1]) for r in robots}
+        poses = poses_in_frame(t, list(xy.values()))
+        tf = frame_transforms(t, xy)
         sink.write(sink.channel(POSES_TOPIC, JSON, "foxglove.PosesInFrame"), t, t, 0,
                    json_bytes(poses))
         sink.write(sink.channel(TF_TOPIC, JSON, "foxglove.FrameTransforms"), t, t, 0,
