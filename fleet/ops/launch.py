@@ -9,6 +9,16 @@ start. Its processes, all writing their logs into the run directory::
     fleet record -o run.mcap -e <every agent>      (with record=True; the agents then
                                                     also log to agents/<id>.mcap)
 
+With ``secure=True`` (``fleet demo --secure``) the run gets its own fleet CA, a
+certificate per robot and one for its operator, and the generated ACL, in ``pki/``
+(:mod:`fleet.ops.secure_run`); ``fleet.toml`` then says ``security = "tls"`` and
+``acl = true``, and every endpoint above is ``tls/`` instead of ``tcp/``: each agent
+listens and connects with its own certificate, the recorder and the demo's own session
+(:meth:`LocalFleet.tool_zenoh_config`) with the operator's. The netem proxies stay
+byte pipes: a TLS session runs end to end through one (the proxy sees only ciphertext,
+the certificates' names are those of 127.0.0.1, where it listens), so the delays are
+the same as in the open run.
+
 Process layout (:func:`plan_layout`, :class:`AgentLayout`): up to
 :data:`ALONE_PER_CORE` robots per core (and at least :data:`ALONE_AT_LEAST`, the
 default four-robot demo), one ``fleet agent`` process per robot. Beyond that the
@@ -63,12 +73,17 @@ import time
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Self
+from typing import IO, TYPE_CHECKING, Any, Self
 
 from fleet.config import FleetConfig, to_toml
-from fleet.errors import FleetError
+from fleet.errors import ConfigError, FleetError
 from fleet.runtime.procs import die_with_parent
 from fleet.runtime.realtime import realtime_refusal
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from fleet.ops.secure_run import SecureRun
 
 __all__ = [
     "AGENTS_PER_PROCESS",
@@ -295,7 +310,9 @@ class LocalFleet:
     (such a robot gets a process of its own). ``record``: run ``fleet record`` into
     ``run.mcap`` and give every agent ``--log agents/<id>.mcap``. ``layout``: the
     agents' processes and priorities; None, :func:`plan_layout` for this computer (its
-    cores, and whether this user may use real-time scheduling).
+    cores, and whether this user may use real-time scheduling). ``secure``: TLS with a
+    CA, certificates and the ACL made for the run (module doc); :attr:`cfg` is then the
+    secured config once :meth:`start` has made them, and :attr:`security` says where.
     """
 
     cfg: FleetConfig
@@ -306,9 +323,19 @@ class LocalFleet:
     progress: Callable[[str], None] = lambda message: None
     record: bool = False
     layout: AgentLayout | None = None
+    secure: bool = False
 
     def __post_init__(self) -> None:
         self.run_dir = Path(self.run_dir)
+        if self.cfg.zenoh.security != "none" and not self.secure:
+            # the agents would get this run's tcp/ endpoints and refuse them, one by one
+            raise ConfigError(
+                "zenoh.security", "", f"is {self.cfg.zenoh.security!r}, but a local run makes "
+                "its own endpoints on loopback, which the agents would refuse; run it with "
+                "--secure (a CA, certificates and the ACL made for the run), or set security "
+                "= 'none' for an open one"
+            )
+        self.security: SecureRun | None = None
         if self.layout is None:
             ids, cores = self.cfg.robot_ids, machine_cores()
             alone = set(self.extra_agent_args)
@@ -365,6 +392,17 @@ class LocalFleet:
         for link in self.log_dir.glob("agent-*.log"):
             if link.is_symlink():  # a grouped run's: this run's own log must not go there
                 link.unlink()
+        if self.secure:
+            from fleet.ops.secure_run import secure_fleet
+
+            self.cfg, self.security = secure_fleet(self.cfg, self.run_dir)
+            self.progress(
+                f"secured: TLS with a fleet CA made for this run, a certificate for each of "
+                f"{len(self.cfg.robot_ids)} robots and operator {self.security.operator!r}, "
+                f"and the generated ACL, in {self.security.directory}; while it runs, tools "
+                f"join as {self.security.operator!r} with --config {self.config_path} "
+                f"--endpoints {self.endpoints_path}"
+            )
         self.config_path.write_text(to_toml(self.cfg), encoding="utf-8")
         self.zenoh_path.write_text(json.dumps(_ZENOH_FILE, indent=2) + "\n", encoding="utf-8")
         layout = self.agent_layout
@@ -422,7 +460,7 @@ class LocalFleet:
         self.connect = {rid: [] for rid in self.cfg.robot_ids}
         for p in self.links:
             endpoint = (
-                f"tcp/{LOCALHOST}:{self.ports[p.server]}" if p.direct else proxies[p.name]
+                self.endpoint(p.server) if p.direct else self._over_proxy(proxies[p.name])
             )
             self.connect[p.client].append(endpoint)
         self.progress(f"starting {layout.describe()}")
@@ -435,7 +473,8 @@ class LocalFleet:
             self.progress(f"recording into {self.mcap_path}")
             args = [
                 "record", "--config", str(self.config_path), "-o", str(self.mcap_path),
-                "--keep-existing", "-c", str(self.zenoh_path), "-l", f"tcp/{LOCALHOST}:0",
+                "--keep-existing", "-c", str(self.zenoh_path),
+                "-l", f"{self.protocol}/{LOCALHOST}:0",
                 "--no-multicast-scouting", "--no-gossip-scouting",
             ]
             for rid in self.cfg.robot_ids:
@@ -526,9 +565,37 @@ class LocalFleet:
         """Where robot ``robot_id``'s agent logs its ticks (with ``record``)."""
         return self.agent_log_dir / f"{robot_id}.mcap"
 
+    @property
+    def protocol(self) -> str:
+        """The Zenoh protocol of every endpoint of the run: ``tls`` when secured."""
+        return "tls" if self.secure else "tcp"
+
     def endpoint(self, robot_id: str) -> str:
         """The Zenoh endpoint robot ``robot_id``'s agent listens on."""
-        return f"tcp/{LOCALHOST}:{self.ports[robot_id]}"
+        return f"{self.protocol}/{LOCALHOST}:{self.ports[robot_id]}"
+
+    def _over_proxy(self, proxy: str) -> str:
+        """A netem proxy's endpoint (``tcp/HOST:PORT``, the socket it listens on) in the
+        run's protocol: under TLS the session's handshake goes through the proxy to the
+        agent behind it, which holds the certificate."""
+        proto, _, address = proxy.partition("/")
+        if proto != "tcp":
+            raise FleetError(f"netem gave {proxy!r}; its proxies forward TCP (tcp/HOST:PORT)")
+        return f"{self.protocol}/{address}"
+
+    def tool_zenoh_config(self) -> zenoh.Config:
+        """A session for a tool of this run (the demo's observer, a test's probe): a
+        peer on loopback that connects to every agent directly, scouting off; when
+        secured, over TLS as the run's operator under the ACL. Call after :meth:`start`."""
+        from fleet.net.bus import isolated_config, zenoh_config
+
+        listen = f"{self.protocol}/{LOCALHOST}:0"
+        agents = [self.endpoint(r) for r in self.cfg.robot_ids]
+        if self.security is None:
+            return isolated_config([listen], agents)
+        return zenoh_config(self.cfg.zenoh, listen=(listen,), connect=tuple(agents),
+                            multicast_scouting=False, gossip_scouting=False, fleet=self.cfg,
+                            identity=self.security.operator)
 
     def write_endpoints(self) -> Path:
         """Write ``endpoints.json`` (DESIGN.md: a run's files) and return its path."""
