@@ -156,7 +156,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             )
         report["suggested_gains"] = suggestion_json(suggestion)
     if args.json:
-        emit_json(report)
+        emit_json(report, units=True)
     else:
         out = console()
         render_analysis(report, out, source=str(args.config))
@@ -252,7 +252,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         plot_run(result, args.plot, title=f"{Path(args.config).name}: {_sim_title(args)}")
         summary["plot"] = str(args.plot)
     if args.json:
-        emit_json(summary)
+        emit_json(summary, units=True)
     else:
         render_sim(summary, console(), source=str(args.config))
     return EXIT_OK if summary["converged"] else EXIT_UNSTABLE

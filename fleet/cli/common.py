@@ -345,8 +345,55 @@ def console(*, stderr: bool = False) -> Console:
     return Console(stderr=stderr)
 
 
-def emit_json(obj: dict[str, Any]) -> None:
-    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False) + "\n")
+# Physical JSON keys named before their names carried a unit, and the name with it. The
+# old name stays beside the new one, same value, for one release (docs/reference.md,
+# "Keys with units"); emit_json(..., units=True) adds the new names in every map of the
+# output where the old ones occur.
+UNIT_KEYS: dict[str, str] = {
+    # fleet analyze, fleet ping, fleet monitor
+    "max_delay": "max_delay_s",
+    "paper_tau_max": "paper_tau_max_s",
+    "exact_tau_max": "exact_tau_max_s",
+    "k1_limit": "k1_limit_per_s2",
+    "k1_limit_paper": "k1_limit_paper_per_s2",
+    "rightmost_real": "rightmost_real_per_s",
+    "rightmost_imag": "rightmost_imag_rad_s",
+    "margin_frequency": "margin_frequency_rad_s",
+    "min_decay": "min_decay_per_s",
+    "max_speed": "max_speed_mps",
+    # fleet sim
+    "position_spread": "position_spread_m",
+    "initial_position_spread": "initial_position_spread_m",
+    "velocity_spread": "velocity_spread_mps",
+    "threshold": "threshold_m",
+    "t_end": "t_end_s",
+    "duration": "duration_s",
+    "dt": "dt_s",
+    "measurement_sigma": "measurement_sigma_m",
+}
+
+
+def with_unit_keys(obj: Any) -> Any:
+    """``obj`` with every map's :data:`UNIT_KEYS` also under the name with its unit,
+    right after the old one (a copy: the caller's maps are left alone)."""
+    if isinstance(obj, list):
+        return [with_unit_keys(v) for v in obj]
+    if not isinstance(obj, dict):
+        return obj
+    out: dict[str, Any] = {}
+    for key, value in obj.items():
+        out[key] = with_unit_keys(value)
+        new = UNIT_KEYS.get(key)
+        if new is not None and new not in obj:
+            out[new] = out[key]
+    return out
+
+
+def emit_json(obj: dict[str, Any], *, units: bool = False) -> None:
+    """One JSON object on stdout; ``units``: with :func:`with_unit_keys`."""
+    sys.stdout.write(
+        json.dumps(with_unit_keys(obj) if units else obj, indent=2, allow_nan=False) + "\n"
+    )
 
 
 @contextmanager

@@ -365,7 +365,7 @@ def cmd_ping(args: argparse.Namespace) -> int:
                                        max_speed=cfg.safety.max_speed)
         report["suggested_gains"] = suggestion_json(suggestion)
     if args.json:
-        emit_json(report)
+        emit_json(report, units=True)
     else:
         out = console()
         render_ping(report, out, source=str(args.config))
@@ -417,7 +417,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
     if args.json:
-        emit_json(snap)
+        emit_json(snap, units=True)
     if interrupted:
         return EXIT_INTERRUPTED
     return EXIT_OK if snap["verdict"]["stable"] is True else EXIT_UNSTABLE
