@@ -155,9 +155,12 @@ def demo_figure(
         velocity_spread,
     )
 
-    fig = Figure(figsize=(15, 9.6), layout="constrained")
+    fig = Figure(figsize=(15, 9.6))
     FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(3, 3)
+    # Fixed margins, not constrained layout: that costs most of the save (1-3 s of the
+    # demo's summary here) for a layout that is the same every run.
+    grid = fig.add_gridspec(3, 3, left=0.05, right=0.985, bottom=0.06, top=0.93,
+                            wspace=0.28, hspace=0.3, width_ratios=(1.0, 1.15, 1.15))
     room_ax = fig.add_subplot(grid[:, 0])
     ax = {
         ("x", 0): fig.add_subplot(grid[0, 1]),
