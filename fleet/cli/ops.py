@@ -2,8 +2,9 @@
 identify``: operating a fleet, by surveying and watching a running one
 (:mod:`fleet.net.survey`, :mod:`fleet.ops.ping_report`, :mod:`fleet.ops.monitor`), running
 a whole one on emulated hardware (:mod:`fleet.ops.demo`), relaying its Zenoh traffic
-between hosts (:mod:`fleet.net.router`), or measuring one robot's actuator lag and dead
-time on its motor board while the fleet is stopped (:mod:`fleet.ops.identify`).
+between hosts (:mod:`fleet.net.router`), measuring one robot's actuator lag and dead
+time on its motor board while the fleet is stopped (:mod:`fleet.ops.identify`), or
+checking a robot's board, wheels, tag, anchors and network (:mod:`fleet.ops.doctor`).
 """
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from contextlib import nullcontext
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -35,13 +37,47 @@ from fleet.cli.common import (
 )
 from fleet.errors import ConfigError, FleetError
 
-__all__ = ["add_parsers", "cmd_demo", "cmd_identify", "cmd_monitor", "cmd_ping", "cmd_router"]
+__all__ = ["add_parsers", "cmd_demo", "cmd_doctor", "cmd_identify", "cmd_monitor", "cmd_ping",
+           "cmd_router"]
 
 # fleet.ops.identify's defaults, repeated so that building the parser imports nothing of it
 # (tests/ops/test_identify.py checks that they agree)
 IDENTIFY_SPEED_MPS = 0.1
 IDENTIFY_HOLD_S = 0.75
 IDENTIFY_HOLD_MAX_S = 5.0
+
+# fleet.ops.live_view's defaults, repeated so that building the parser imports nothing of it
+FOXGLOVE_DEFAULT = ("127.0.0.1", 8765)
+
+
+def foxglove_address(text: str) -> tuple[str, int]:
+    """``--foxglove``'s ``[HOST:]PORT`` (``[::1]:PORT`` for an IPv6 address)."""
+    host, sep, port = text.rpartition(":")
+    bad = False
+    if not sep:
+        host = FOXGLOVE_DEFAULT[0]
+    elif host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif ":" in host:
+        bad = True  # an IPv6 address needs its brackets: [::1]:8765
+    if bad or not host or not port.isdigit() or int(port) > 65535:
+        raise argparse.ArgumentTypeError(
+            f"'{text}' is not [HOST:]PORT: give a port 0-65535 (0: any free one), e.g. 8765 "
+            "or 127.0.0.1:8765 ([::1]:8765 for IPv6)")
+    return host, int(port)
+
+
+def _add_foxglove(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--foxglove", nargs="?", const=FOXGLOVE_DEFAULT, type=foxglove_address,
+        metavar="[HOST:]PORT",
+        help="also serve the fleet live to Foxglove (its WebSocket protocol; in Foxglove: "
+        "Open connection, Foxglove WebSocket, ws://HOST:PORT; layout: "
+        "examples/foxglove_layout.json): poses, transforms, a 3D scene of the room, robots, "
+        "targets and links coloured by their share of the margin, every diag, and the "
+        "verdict and link delays once a second. Default address 127.0.0.1:8765 (loopback "
+        "only; another host is said in one line: no authentication, no TLS)",
+    )
 
 
 def add_parsers(sub: Any) -> None:
@@ -52,6 +88,7 @@ def add_parsers(sub: Any) -> None:
     _add_demo(sub)
     _add_router(sub)
     _add_identify(sub)
+    _add_doctor(sub)
 
 
 def _add_ping(sub: Any) -> None:
@@ -137,6 +174,7 @@ def _add_monitor(sub: Any) -> None:
         "--timeout", type=positive(float), default=10.0, metavar="SECONDS",
         help="--once: give up after this long (default 10 s)",
     )
+    _add_foxglove(mon)
     add_zenoh_flags(mon, tool=True)
     mon.set_defaults(func=cmd_monitor)
 
@@ -157,7 +195,9 @@ def _add_demo(sub: Any) -> None:
     )
     which = dm.add_mutually_exclusive_group()
     which.add_argument("--config", "-C", metavar="F", help="fleet.toml to run (default: "
-                       "examples/paper_physical.toml, embedded)")
+                       "the paper's physical experiment with the velocity damping k3 = 1, "
+                       "fleet/examples/paper_physical.toml, embedded; "
+                       "examples/paper_physical.toml is the paper's own law)")
     which.add_argument(
         "--robots",
         type=positive(int),
@@ -188,6 +228,22 @@ def _add_demo(sub: Any) -> None:
         action="store_true",
         help="do not record (by default the fleet goes to DIR/run.mcap through fleet "
         "record, and each agent's ticks to DIR/agents/<id>.mcap for fleet replay --check)",
+    )
+    _add_foxglove(dm)
+    dm.add_argument(
+        "--secure",
+        action="store_true",
+        help="run the fleet secured, as docs/security.md sets one up: a fleet CA made for "
+        "this run (its key deleted once used), a certificate per robot and one for the "
+        "operator \"ops\" (or those of [zenoh] operators; keys 0600, in DIR/pki, mode "
+        "0700), and the access control "
+        "generated from the config (DIR/pki/acl.json5: each robot publishes only its own "
+        "keys); every agent, the recorder and the demo's own session (the live view "
+        "too) connect with their certificates over TLS, through the same netem proxies. "
+        "A session without a certificate of this run's CA cannot connect. Tools join "
+        "with --config DIR/fleet.toml --endpoints DIR/endpoints.json. A --config file's "
+        "own [zenoh] security is replaced for the run. The summary's \"security\" says "
+        "where the files are",
     )
     dm.set_defaults(func=cmd_demo)
 
@@ -281,6 +337,48 @@ def _add_identify(sub: Any) -> None:
     )
     add_zenoh_flags(idf, tool=True)
     idf.set_defaults(func=cmd_identify)
+
+
+def _add_doctor(sub: Any) -> None:
+    dr = sub.add_parser(
+        "doctor",
+        help="check a robot as a technician would: board, wheels, tag, anchors, position, "
+        "Zenoh, clocks, delays",
+        description="Check robot ID (default: every robot of the file) through the clients "
+        "the agent uses, and print a pass/fail table with the fix for each failure: the "
+        "motor board answers (firmware version, geometry, faults) and its watchdog is "
+        "armed (one zero setpoint, then it must trip); with --move, the robot spins in "
+        "place for 0.7 s (0.05 m/s rim speed, 7 degrees each way and back) and each "
+        "wheel's encoder must count in the commanded direction (the wheels zeroed after, "
+        "the e-stop engaged if anything failed); the UWB tag answers in TLV mode at "
+        "[plant] uwb_period_s; the anchors it reports are the file's [uwb] anchors "
+        "(within 0.1 m); its position is inside the fence; the fleet's Zenoh reaches a "
+        "router or peer and every other robot's agent (liveliness, pings); each linked "
+        "neighbour's clock offset; the measured delays inside the as-built margin (as "
+        "fleet ping judges them). A robot whose agent runs keeps its devices: they are "
+        "skipped. --move is refused (exit 2) while any agent of the fleet runs, and then "
+        "skips the network rows. Exit 0 when no check fails (warnings and skips pass), "
+        "3 when one does, 2 for bad input, 130 for Ctrl-C.",
+    )
+    add_config(dr)
+    dr.add_argument("--robot", metavar="ID",
+                    help="the robot to check (default: every robot of the file)")
+    dr.add_argument(
+        "--move", action="store_true",
+        help="also spin the robot in place for 0.7 s to check each wheel's encoder "
+        "direction (on a stand, or with room to turn; refused while the fleet runs)",
+    )
+    dr.add_argument(
+        "--release-estop", action="store_true",
+        help="release the board's e-stop if it is engaged (the robot is clear to move)",
+    )
+    dr.add_argument(
+        "--no-fleet-check", action="store_true",
+        help="with --move: do not listen for running agents first (only when the fleet's "
+        "Zenoh cannot be reached and you know no agent runs)",
+    )
+    add_zenoh_flags(dr, tool=True)
+    dr.set_defaults(func=cmd_doctor)
 
 
 _SURVEY_FLAGS = {"samples": "-n/--samples", "warmup_s": "-w/--warmup", "size": "-s/--size",
@@ -391,7 +489,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, on_term)
     interrupted = False
     try:
-        with FleetMonitor(cfg, zconf) as monitor:
+        with FleetMonitor(cfg, zconf) as monitor, _live_view(args, monitor, err, "monitor"):
             if args.once:
                 with err.status("waiting for every robot's diag", spinner="dots") \
                         if err.is_terminal else nullcontext():
@@ -461,6 +559,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         run_dir = Path("runs") / stamp
     if run_dir.exists() and not run_dir.is_dir():
         raise FleetError(f"--out {run_dir}: exists and is not a directory; give a directory")
+    if args.foxglove is not None:
+        _foxglove_first(args.foxglove, "demo")
 
     def on_term(signum: int, frame: object) -> None:
         # SIGTERM ends the run as Ctrl-C does: agents first, then the emulator, summary kept
@@ -470,7 +570,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     try:
         summary = run_demo(
             cfg, run_dir=run_dir, duration_s=args.duration, seed=args.seed, source=source,
-            record=not args.no_record,
+            record=not args.no_record, foxglove=args.foxglove, secure=args.secure,
         )
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -479,6 +579,37 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if summary["interrupted"]:
         return EXIT_INTERRUPTED
     return EXIT_OK if summary["converged"] else EXIT_UNSTABLE
+
+
+def _foxglove_first(address: tuple[str, int], command: str) -> None:
+    """Before anything starts: the address must be free, and one beyond loopback is said."""
+    import logging
+
+    from fleet.ops.live_view import check_listen, exposure_note
+
+    # The SDK logs every viewer that drops its connection as an error; a viewer coming
+    # and going is not the fleet's business (the view's own failures are raised).
+    logging.getLogger("foxglove").setLevel(logging.CRITICAL)
+    check_listen(*address)
+    note = exposure_note(*address)
+    if note is not None:
+        console(stderr=True).print(f"fleet {command}: {note}", highlight=False, markup=False,
+                                   soft_wrap=True)
+
+
+@contextmanager
+def _live_view(args: argparse.Namespace, monitor: Any, err: Any, command: str) -> Iterator[None]:
+    """``--foxglove``: a live view on ``monitor`` while the block runs (else nothing)."""
+    if args.foxglove is None:
+        yield
+        return
+    from fleet.ops.live_view import LiveView
+
+    _foxglove_first(args.foxglove, command)
+    with LiveView(monitor, *args.foxglove) as view:
+        err.print(f"[dim]fleet {command}:[/] Foxglove live view on {view.url}", highlight=False,
+                  soft_wrap=True)
+        yield
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -578,3 +709,41 @@ def cmd_identify(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_ERROR
     return EXIT_OK
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    import sys
+
+    from fleet.ops.doctor import DoctorRefusedError, render, run_doctor, to_json
+
+    cfg = load(args)
+    if args.robot is not None and args.robot not in cfg.robot_ids:
+        raise ConfigError(
+            str(args.config), "robots",
+            f"no robot {args.robot!r}; the robots are {', '.join(cfg.robot_ids)}",
+        )
+    robots = [args.robot] if args.robot is not None else list(cfg.robot_ids)
+
+    def moving(robot: str, seconds: float) -> None:
+        # a safety notice, on stderr also with --json; a plain print (one line)
+        print(f"fleet doctor {robot}: the wheels turn now for {seconds:.1f} s (spinning in "
+              "place); Ctrl-C stops them", file=sys.stderr, flush=True)
+
+    try:
+        with stop_on_signals() as stop:
+            report = run_doctor(
+                cfg, robots, zenoh_from_args(args, cfg), stop, move=args.move,
+                release_estop=args.release_estop, fleet_check=not args.no_fleet_check,
+                on_moving=moving,
+            )
+    except DoctorRefusedError as exc:
+        print(f"fleet doctor: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.json:
+        emit_json(to_json(report))
+    else:
+        render(report, console())
+    if stop.is_set():
+        print("fleet doctor: interrupted; the wheels are stopped", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK if report.ok else EXIT_UNSTABLE

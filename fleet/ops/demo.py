@@ -48,9 +48,21 @@ from fleet.analysis.formation import (
 )
 from fleet.config import FleetConfig
 from fleet.errors import FleetError
-from fleet.net.bus import Bus, isolated_config
+from fleet.net.bus import Bus
 from fleet.net.messages import State
 from fleet.ops.launch import STOP_TIMEOUT_S, LocalFleet
+from fleet.ops.why import (
+    LagWatch,
+    agent_log_text,
+    holding_words,
+    machine_report,
+    print_why,
+    robot_why,
+    slow_suffix,
+    state_words,
+    too_slow_note,
+    world_lag,
+)
 
 __all__ = ["DemoObserver", "run_demo", "simulate_like"]
 
@@ -124,7 +136,8 @@ class DemoObserver:
 
 
 def _live_view(
-    cfg: FleetConfig, obs: DemoObserver, elapsed: float, duration: float
+    cfg: FleetConfig, obs: DemoObserver, elapsed: float, duration: float,
+    behind_s: float | None = None, source: str = "",
 ) -> Group:
     states, diags = obs.snapshot()
     t = Table(expand=False)
@@ -133,13 +146,7 @@ def _live_view(
     ids = cfg.robot_ids
     for rid in ids:
         s, d = states.get(rid), diags.get(rid, {})
-        safety = d.get("safety", {}) if isinstance(d.get("safety"), dict) else {}
-        if not d:
-            what = Text("starting", style="dim")
-        elif safety.get("driving"):
-            what = Text("driving", style="green")
-        else:
-            what = Text(f"hold: {safety.get('reason', '?')}", style="yellow")
+        what = Text(*state_words(d))  # driving, or what it waits for in words
         ages = []
         nbs = d.get("neighbours", {}) if isinstance(d.get("neighbours"), dict) else {}
         for j, nb in nbs.items():
@@ -160,7 +167,8 @@ def _live_view(
             " (estimates)",
             style="green" if ok else "",
         )
-    return Group(head, t)
+    slow = too_slow_note(behind_s, len(ids), source)
+    return Group(head, t) if slow is None else Group(head, Text(slow, style="red"), t)
 
 
 def simulate_like(
@@ -212,11 +220,21 @@ def run_demo(
     extra_agent_args: dict[str, tuple[str, ...]] | None = None,
     on_ready: Callable[[LocalFleet], None] | None = None,
     record: bool = True,
+    foxglove: tuple[str, int] | None = None,
+    secure: bool = False,
 ) -> dict[str, Any]:
     """Run the demo (module doc) and return its summary; raises FleetError on failure.
 
+    ``foxglove``: (host, port) of a Foxglove live view of the run
+    (:class:`~fleet.ops.live_view.LiveView`, on the demo's own session), from the moment
+    the agents start until they stop.
+
     ``record``: ``fleet record`` into ``run.mcap`` and every agent's tick log into
     ``agents/<id>.mcap`` (:class:`~fleet.ops.launch.LocalFleet`).
+
+    ``secure``: TLS with a fleet CA, certificates and the ACL made for the run, for
+    every agent, the recorder and the demo's own session
+    (:mod:`fleet.ops.secure_run`); the summary's ``security`` says where they are.
 
     ``on_ready`` is called once every agent is alive (tests use it to act on the run).
     Ctrl-C ends the run early: the summary then has ``"interrupted": true``.
@@ -235,11 +253,14 @@ def run_demo(
         extra_agent_args=extra_agent_args or {},
         progress=progress,
         record=record,
+        secure=secure,
     )
     obs = DemoObserver(cfg)
+    lag = LagWatch(fleet.truth_path)  # the emulated world behind the wall clock
     interrupted = False
     started_at = time.monotonic()
     bus: Bus | None = None
+    view: Any = None  # fleet.ops.live_view.LiveView, imported only when asked for
     ran_s = 0.0
     # the configured delays judged while the fleet starts: said before the run begins
     before = _ConfiguredVerdict(cfg, progress)
@@ -247,12 +268,20 @@ def run_demo(
     try:
         before.start()
         fleet.start()
-        zconf = isolated_config(["tcp/127.0.0.1:0"], [fleet.endpoint(r) for r in cfg.robot_ids])
+        zconf = fleet.tool_zenoh_config()  # the run's operator when secured
         bus = Bus(cfg.key_prefix, None, zconf).open()
         # the 10 Hz poses: enough for a view, and no load on the agents' full-rate States
         bus.subscribe_states(obs.on_state, frozenset(cfg.robot_ids), kind="pose")
         bus.subscribe_diag(obs.on_diag)
-        _wait_alive(bus, fleet, cfg, progress)
+        if foxglove is not None:
+            from fleet.ops.live_view import LiveView
+
+            view = LiveView.on_bus(cfg, bus, *foxglove).start()
+            progress(f"Foxglove live view on {view.url}")
+        try:
+            _wait_alive(bus, fleet, cfg, progress)
+        except FleetError as exc:  # an agent that gave up on its devices: say if slow
+            raise FleetError(f"{exc}{slow_suffix(lag, len(cfg.robots), source)}") from None
         fleet.write_endpoints()
         progress(f"all {len(cfg.robots)} agents up; endpoints in {fleet.endpoints_path}")
         pre_verdict = before.report()
@@ -273,17 +302,29 @@ def run_demo(
                         name = dead[0]
                         raise FleetError(
                             f"{name} exited during the run: {fleet.tail(name, 1) or 'see its log'}"
+                            + slow_suffix(lag, len(cfg.robots), source)
                         )
-                    live.update(_live_view(cfg, obs, ran_s, duration_s))
+                    behind_s = lag.behind_s()
+                    live.update(_live_view(cfg, obs, ran_s, duration_s, behind_s, source))
                     if not live_ok and time.monotonic() >= next_log:
                         next_log += _LOG_EVERY_S
-                        progress(_one_line(cfg, obs, ran_s))
+                        progress(_one_line(cfg, obs, ran_s, behind_s))
                     time.sleep(_REFRESH_S)
         except KeyboardInterrupt:
             interrupted = True
             progress("interrupted: stopping the fleet")
+    except KeyboardInterrupt:
+        # Ctrl-C while the fleet starts: stop what has started, and still write the
+        # summary of what ran (nothing, or the first seconds) and keep the recording.
+        interrupted = True
+        progress("interrupted while starting: stopping what has started")
     finally:
         ended_wall_s = time.time() if fleet.started else None
+        if view is not None:
+            try:
+                view.stop()
+            except Exception:  # the view failing must not cost the run its stop and summary
+                log.exception("the Foxglove live view")
         if bus is not None:
             bus.close()
         codes = fleet.stop()
@@ -355,7 +396,9 @@ class _NoLive:
         return None
 
 
-def _one_line(cfg: FleetConfig, obs: DemoObserver, elapsed: float) -> str:
+def _one_line(
+    cfg: FleetConfig, obs: DemoObserver, elapsed: float, behind_s: float | None = None
+) -> str:
     states, diags = obs.snapshot()
     driving = sum(1 for d in diags.values() if isinstance(d.get("safety"), dict)
                   and d["safety"].get("driving"))
@@ -364,7 +407,11 @@ def _one_line(cfg: FleetConfig, obs: DemoObserver, elapsed: float) -> str:
         pos = np.array([[states[r].pos for r in cfg.robot_ids]])
         offsets = np.array([r.offset for r in cfg.robots])
         text += f", formation error {float(formation_error(pos, offsets)[0]) * 100:.1f} cm (est.)"
-    return text
+    holding = holding_words(diags)
+    if holding:
+        text += f"; not driving: {holding}"
+    slow = too_slow_note(behind_s, len(cfg.robots))
+    return text if slow is None else f"{text}; {slow}"
 
 
 def _wait_alive(
@@ -403,14 +450,21 @@ def _finish(
     from fleet.report.plotting import plot_demo
 
     offsets = np.array([r.offset for r in cfg.robots])
-    traj = read_truth(fleet.truth_path, cfg.robot_ids)
+    if fleet.truth_path.exists():
+        traj = read_truth(fleet.truth_path, cfg.robot_ids)
+    else:  # interrupted before the emulator wrote its first line
+        none = np.zeros((0, len(cfg.robots), 2))
+        traj = Trajectories(tuple(cfg.robot_ids), np.zeros(0), none, none.copy())
     if ended_wall_s is not None:
         # After the agents are stopped the world keeps running at rest: not the run's.
         traj = traj.until(ended_wall_s)
     summ = summarize(traj, offsets)
     links = obs.link_report()
+    # A negative mean age is no delay: a State stamped ahead of its receiver's clock (a
+    # forgery in an open fleet) was used; the model and the verdict skip that link.
     measured = {
-        (lk["from"], lk["to"]): lk["age_ms"] / 1e3 for lk in links if lk["age_ms"] is not None
+        (lk["from"], lk["to"]): lk["age_ms"] / 1e3
+        for lk in links if lk["age_ms"] is not None and lk["age_ms"] >= 0
     }
     measured_verdict = _verdict_for(cfg, measured)
     model = simulate_like(cfg, traj, measured)
@@ -437,6 +491,7 @@ def _finish(
     title = f"fleet demo: {source or cfg.fleet.name}, {len(cfg.robots)} robots"
     plot_demo(traj, offsets, cfg.room, plot_path, title=title, model=model)
     _, diags = obs.snapshot()
+    lag = world_lag(fleet.truth_path, ended_wall_s)
     robots: dict[str, Any] = {}
     for rid in cfg.robot_ids:
         d = diags.get(rid, {})
@@ -448,6 +503,14 @@ def _finish(
             "state": "driving" if safety.get("driving") else safety.get("reason"),
             "safety_stops": safety.get("stops"),
             "hold_reasons": safety.get("reasons"),
+            # why it was not driving at the end, in words (None: it was driving)
+            "why": robot_why(
+                rid, diags, exit_code=codes.get(f"agent-{rid}"),
+                log_text="" if rid in diags else agent_log_text(fleet.log_dir, rid),
+                behind_s=None if lag is None else lag.behind_s,
+            ),
+            "drove": safety.get("drove"),
+            "held_s": safety.get("held_s"),
             "guard_actions": safety.get("actions"),
             "drops": d.get("drops"),
             "jitter_ms": loop.get("jitter_ms"),
@@ -460,11 +523,18 @@ def _finish(
         "velocity_spread_mps": _round(summ.velocity_spread_mps),
         "time_to_converge_s": _round(summ.time_to_converge_s, 2),
         "initial_formation_error_m": _round(summ.initial_error_m),
-        "mcap": str(fleet.mcap_path) if fleet.record else None,
+        # the formation's centre on the truth: speed over the last 20 s, and the farthest
+        # it got from where the fleet first formed up (fleet.analysis.formation)
+        "centre_drift_mps": _round(summ.centre_drift_mps),
+        "centre_travel_m": _round(summ.centre_travel_m),
+        # None also when a Ctrl-C came before the recorder had opened its file
+        "mcap": str(fleet.mcap_path) if fleet.record and fleet.mcap_path.exists() else None,
         "agent_logs": {r: str(fleet.agent_log(r)) for r in cfg.robot_ids} if fleet.record
         else None,
         "recording": _recording(fleet) if fleet.record else None,
         "plot": str(plot_path),
+        # TLS, the CA and certificates of a --secure run (None: an open fleet)
+        "security": None if fleet.security is None else fleet.security.report(),
         "run_dir": str(fleet.run_dir),
         "duration_s": round(ran_s, 2),
         "interrupted": interrupted,
@@ -476,6 +546,8 @@ def _finish(
         "measured_delays_verdict": measured_verdict,
         "links": links,
         "per_robot": robots,
+        # whether this computer kept up: the emulated world's lag, the loops' overruns
+        "machine": machine_report(lag, diags, len(cfg.robots), source),
     }
     (fleet.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     _print_summary(summary, err)
@@ -543,6 +615,7 @@ def _print_summary(summary: dict[str, Any], err: Console) -> None:
         ),
         highlight=False,
     )
+    print_why(summary, err)  # the machine's note, and why robots were not driving
     t = Table(title="links: configured delay and what the agents saw")
     for col in ("link", "delay (ms)", "transport p50 (ms)", "age at use (ms)"):
         t.add_column(col, justify="right")
@@ -586,6 +659,14 @@ def _print_summary(summary: dict[str, Any], err: Console) -> None:
             "[red]agents that did not exit cleanly[/] (exit code; -9: killed after "
             f"{STOP_TIMEOUT_S:.0f} s): "
             + ", ".join(f"{r} {c}" for r, c in bad.items()),
+            highlight=False,
+        )
+    sec = summary.get("security")
+    if sec:
+        err.print(
+            f"secured: TLS with mutual authentication and the generated ACL; CA {sec['ca']}, "
+            f"certificates and keys of {', '.join(sec['identities'])} in {sec['certs']}, "
+            f"ACL {sec['acl_file']}",
             highlight=False,
         )
     err.print(f"plot: {summary['plot']}   run: {summary['run_dir']}", highlight=False)

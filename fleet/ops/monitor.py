@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -69,6 +70,7 @@ from rich.text import Text
 from firmware_iface.threads import ThreadRunner
 from fleet.analysis.formation import formation_error, velocity_spread
 from fleet.config import FleetConfig
+from fleet.control.holds import describe
 from fleet.net.bus import Bus
 from fleet.net.messages import State
 
@@ -139,6 +141,8 @@ class _RobotDiag:
     arming: dict[str, Any]
     jitter_p99_ms: float | None
     processing_p99_ms: float | None
+    why: str = ""  # the reason in words (the agent's ``safety.why``)
+    drove: bool | None = None  # whether it has driven since its loop began
 
 
 # A verdict is judged again only when some link's age at use has moved by this much
@@ -178,6 +182,7 @@ class FleetMonitor:
         *,
         bus: Bus | None = None,
         clock: Callable[[], float] = time.monotonic,
+        verdict_nice: int = 0,
     ) -> None:
         if (zconf is None) == (bus is None):
             raise ValueError("give a Zenoh config or an open bus, not both")
@@ -188,6 +193,9 @@ class FleetMonitor:
         self._bus = bus
         self._own_bus = bus is None
         self._clock = clock
+        # the verdict thread's niceness (fleet.ops.live_view sets it where the monitor
+        # shares the fleet's computer: the verdict then takes only CPU the fleet leaves)
+        self.verdict_nice = verdict_nice
         self.ids = cfg.robot_ids
         self.links = tuple((d.source, d.target) for d in cfg.directed_links())
         self.configured = {(d.source, d.target): d.delay for d in cfg.directed_links()}
@@ -205,6 +213,10 @@ class FleetMonitor:
         self._counts: dict[str, int] = {}  # diags accepted per robot
         self._verdict = _Verdict()
         self.verdicts = 0
+        # called, on the Zenoh thread, with each accepted pose and diag (fleet.ops.live_view:
+        # a tap must only hand the message on, never block)
+        self.pose_taps: list[Callable[[State], None]] = []
+        self.diag_taps: list[Callable[[str, Mapping[str, Any]], None]] = []
         self._runner = ThreadRunner(
             "fleet-monitor", self._run, what="monitor verdict thread", logger=log
         )
@@ -296,11 +308,17 @@ class FleetMonitor:
                 },
                 jitter_p99_ms=_num(_get(_get(diag, "loop"), "jitter_ms").get("p99")),
                 processing_p99_ms=_num(_get(diag, "processing_ms").get("p99")),
+                why=_text(safety.get("why")) or describe(_text(safety.get("reason"))),
+                drove=drove if isinstance(drove := safety.get("drove"), bool) else None,
             )
+        for tap in self.diag_taps:
+            tap(robot, diag)
 
     def on_pose(self, state: State) -> None:
         with self._lock:
             self._poses[state.id] = (state, self._clock())
+        for tap in self.pose_taps:
+            tap(state)
 
     # -- the verdict -------------------------------------------------------------------
 
@@ -377,6 +395,8 @@ class FleetMonitor:
                 self._verdict = v
 
     def _run(self) -> None:
+        if self.verdict_nice:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.verdict_nice)
         last = -math.inf
         while not self._runner.stop_event.wait(0.1):
             now = self._clock()
@@ -452,6 +472,8 @@ class FleetMonitor:
                 "vel": None if p is None else [round(x, 4) for x in p[0].vel],
                 "state": state,
                 "reason": "" if d is None else d.reason,
+                "why": "" if d is None else d.why,
+                "drove": None if d is None else d.drove,
                 "safety_stops": None if d is None else d.stops,
                 "arming": None if d is None else dict(d.arming),
                 "jitter_p99_ms": None if d is None else d.jitter_p99_ms,
@@ -565,7 +587,10 @@ def render(snap: Mapping[str, Any], title: str = "fleet monitor") -> Group:
         if r["state"] == "driving":
             what = Text("driving", style="green")
         elif r["state"] == "hold":
-            what = Text(f"hold: {r['reason'] or '?'}", style="yellow")
+            why = r.get("why") or r["reason"] or "?"
+            waits = r.get("drove") is False  # it never drove yet
+            what = Text(why if waits and why.startswith("waiting") else
+                        f"{'waiting' if waits else 'hold'}: {why}", style="yellow")
         else:
             what = Text(r["state"], style="dim")
         arm = r["arming"]

@@ -339,6 +339,51 @@ def test_ctrl_c_stops_everything_and_keeps_the_summary(tmp_path: Path) -> None:
     _assert_cleaned_up(run_dir)
 
 
+@pytest.mark.timeout(120)
+def test_ctrl_c_while_the_fleet_starts_still_leaves_a_summary_and_clean_logs(
+    tmp_path: Path,
+) -> None:
+    """Ctrl-C before the robots drive (the agents are starting): what had started is
+    stopped, the summary says the run was interrupted, and no log ends in a traceback."""
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleet.cli", "demo", "--out", str(run_dir), "--duration", "300"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=tmp_path,
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (run_dir / "logs" / "agent-r1.log").exists():
+            assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
+            assert time.monotonic() < deadline, "the demo did not start its agents"
+            time.sleep(0.05)
+        assert not (run_dir / "endpoints.json").exists()  # not up yet: still starting
+        proc.send_signal(signal.SIGINT)
+        _out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err.decode()[-2000:]
+    summary: dict[str, Any] = json.loads((run_dir / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["converged"] is False
+    assert summary["mcap"] is None or Path(summary["mcap"]).exists()
+    for log in (run_dir / "logs").glob("*.log"):
+        assert "Traceback" not in log.read_text(), log
+    assert "Traceback" not in err.decode()
+    # nothing left running, no device left behind (no endpoints were written: the
+    # fleet never came up)
+    deadline = time.monotonic() + 5.0
+    while _leftovers(run_dir) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _leftovers(run_dir) == []
+    if (run_dir / "devices.json").exists():
+        for entry in json.loads((run_dir / "devices.json").read_text()).values():
+            for path in entry.values():
+                assert not os.path.lexists(path), f"{path} left behind"
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize(
     ("args", "needle"),
