@@ -25,6 +25,7 @@ from fleet.cli.common import (
     non_negative,
     positive,
 )
+from fleet.errors import ConfigError
 
 if TYPE_CHECKING:
     from fleet.analysis.gain_design import Suggestion
@@ -85,13 +86,43 @@ def _add_analyze(sub: Any) -> None:
 def _add_sim(sub: Any) -> None:
     sm = sub.add_parser(
         "sim",
-        help="numerical simulation of the paper's system (14)",
+        help="simulate the loop as built (or, --ideal, the paper's system (14))",
         description="Simulate the fleet's consensus with per-link delays, formation "
-        "offsets and noise (method of steps). Exit 3 when it does not converge.",
+        "offsets and noise. By default the loop as built, the one fleet analyze judges: "
+        "each robot's controller ticking at [fleet] rate_hz at its own phase, the States "
+        "used at the receiver's next tick, the agents' own controller with its "
+        "velocity command and [safety] max_speed/max_accel, the wheels' dead time and "
+        "lag, the Kalman filter on encoder velocity and 10 Hz UWB ([plant]). --ideal: "
+        "the paper's continuous system (14) (method of steps). Exit 3 when it does not "
+        "converge.",
     )
     add_config(sm)
     sm.add_argument("--duration", type=positive(float), default=30.0, help="seconds (default 30)")
-    sm.add_argument("--dt", type=positive(float), default=1e-3, help="step, s (default 0.001)")
+    sm.add_argument(
+        "--ideal",
+        action="store_true",
+        help="simulate the paper's continuous system (14) instead of the loop as built",
+    )
+    sm.add_argument(
+        "--phases",
+        choices=["staggered", "synchronous", "random"],
+        default="staggered",
+        help="as built: the robots' tick phases: evenly staggered over the period (as the "
+        "agents of one process run; default), all together, or random (seeded by --seed: "
+        "agents in processes of their own)",
+    )
+    sm.add_argument(
+        "--estimator",
+        choices=["config", "exact"],
+        default="config",
+        help="as built: each robot's estimate: its [plant] estimator (the agent's Kalman "
+        "filter unless \"exact\"; default) or its true state for every robot",
+    )
+    sm.add_argument(
+        "--dt", type=positive(float), default=1e-3,
+        help="--ideal: integration step, s (default 0.001); the loop as built is exact "
+        "between its events",
+    )
     sm.add_argument(
         "--noise",
         choices=["none", "constant", "uniform", "gaussian"],
@@ -101,10 +132,11 @@ def _add_sim(sub: Any) -> None:
     )
     sm.add_argument(
         "--measurement-noise",
-        type=non_negative,
+        type=_sigma,
         default=0.0,
         metavar="SIGMA",
-        help="Gaussian position-measurement noise, metres",
+        help="Gaussian position-measurement noise, metres (as built: on each UWB fix, per "
+        "axis; 'uwb': the tags' own, the sigma the agent's filter assumes, 0.07)",
     )
     sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     sm.add_argument("--runs", type=positive(int), default=1, help="Monte-Carlo runs")
@@ -112,7 +144,8 @@ def _add_sim(sub: Any) -> None:
     sm.add_argument(
         "--sampled",
         action="store_true",
-        help="simulate the digital controller at [fleet] rate_hz with zero-order hold",
+        help="--ideal: the digital controller at [fleet] rate_hz with zero-order hold "
+        "(the loop as built always ticks at that rate)",
     )
     sm.add_argument(
         "--delay-scale",
@@ -209,17 +242,24 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from fleet.analysis.sim import SimProblem, noise_from_config, simulate
+    from fleet.analysis.sim.ticks import LoopSpec, robot_timings, simulate_ticks
     from fleet.analysis.topology import Topology
+    from fleet.control.estimator import EstimatorParams
     from fleet.report.render import render_sim
 
     cfg = load(args)
+    if args.sampled and not args.ideal:
+        raise ConfigError("--sampled", "", "the loop as built always ticks at [fleet] "
+                          "rate_hz; --sampled is the digital controller of --ideal")
     if args.plot:
         # before the simulation, which may take minutes: a typo in the path fails now
         check_output(args.plot, "--plot")
     if args.delay_scale != 1.0:
         cfg = cfg.scaled_delays(args.delay_scale)
     problem = SimProblem.from_config(cfg, self_delay=args.self_delay)
-    noise = noise_from_config(cfg, args.noise, args.measurement_noise)
+    sigma = EstimatorParams().sigma_uwb if args.measurement_noise == "uwb" \
+        else float(args.measurement_noise)
+    noise = noise_from_config(cfg, args.noise, sigma if args.ideal else 0.0)
     rate = cfg.fleet.rate_hz if args.sampled else None
     err = console(stderr=True)
     show = not args.json and err.is_terminal
@@ -233,17 +273,36 @@ def cmd_sim(args: argparse.Namespace) -> int:
         transient=True,
     ) as bar:
         task = bar.add_task("sim", total=1.0)
-        result = simulate(
-            problem,
-            duration=args.duration,
-            dt=args.dt,
-            noise=noise,
-            runs=args.runs,
-            seed=args.seed,
-            sampled_rate_hz=rate,
-            progress=lambda f: bar.update(task, completed=f),
-        )
+        if args.ideal:
+            result = simulate(
+                problem,
+                duration=args.duration,
+                dt=args.dt,
+                noise=noise,
+                runs=args.runs,
+                seed=args.seed,
+                sampled_rate_hz=rate,
+                progress=lambda f: bar.update(task, completed=f),
+            )
+        else:
+            result, _ = simulate_ticks(
+                problem,
+                LoopSpec.from_config(cfg),
+                duration=args.duration,
+                timing=robot_timings(problem.n, cfg.fleet.rate_hz, args.phases, args.seed),
+                estimator=args.estimator,
+                noise=noise,
+                uwb_sigma=sigma,
+                runs=args.runs,
+                seed=args.seed,
+                output_dt=args.duration / SIM_OUTPUTS,
+                progress=lambda f: bar.update(task, completed=f),
+            )
     summary = result.summary()
+    summary["model"] = "ideal" if args.ideal else "as_built"
+    if not args.ideal:
+        # the sensors' noise is on the fixes here (the ideal model's is on every state)
+        summary["measurement_sigma"] = sigma
     summary["zeta"] = _zeta_used(cfg, args.noise)
     summary["spanning_tree"] = Topology.from_config(cfg).has_spanning_tree()
     if args.plot:
@@ -265,8 +324,17 @@ def _zeta_used(cfg: FleetConfig, mode: str) -> dict[str, Any]:
     return {"noise": mode, "min": used[0], "max": used[1], "analyzed": [lo, hi]}
 
 
+# Output samples of an as-built run (what the ideal model's n_out gives it).
+SIM_OUTPUTS = 2000
+
+
+def _sigma(text: str) -> float | str:
+    """``--measurement-noise``: metres, or ``uwb`` for the tags' own sigma."""
+    return "uwb" if text.strip().lower() == "uwb" else non_negative(text)
+
+
 def _sim_title(args: argparse.Namespace) -> str:
-    bits = [f"noise {args.noise}"]
+    bits = ["ideal (14)" if args.ideal else "as built", f"noise {args.noise}"]
     if args.delay_scale != 1.0:
         bits.append(f"delays x{args.delay_scale:g}")
     if args.sampled:

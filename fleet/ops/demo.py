@@ -11,12 +11,15 @@ directory and returns the summary (DESIGN.md "demo" keys, and more). By default 
 is recorded: ``fleet record`` into ``run.mcap``, each agent's ticks into
 ``agents/<id>.mcap``, both named in the summary.
 
-The model check: the same config is simulated (:mod:`fleet.analysis.sim`, the digital
-controller at ``rate_hz``, zeta = 1) from the robots' true positions when they started
-to move, with each link's delay set to the age the agents' controllers actually saw
-(their diag, mean over the run); ``model_rms_m`` is the RMS distance between the true and
-the simulated positions over the run. The agents' speed and acceleration limits
-([safety]) are not in the model: where they bind, the two part.
+The model check: the same config is simulated as built (:mod:`fleet.analysis.sim.ticks`:
+the ticks at ``rate_hz``, the agents' controller with its [safety] speed and
+acceleration limits, the wheels' lag, the Kalman filter, zeta = 1, no sensor noise) from
+the robots' true positions when they started to move, with each link's transport delay
+and clock error as the agents measured them (their diag: latency, clock offset) and
+tick phases that reproduce the ages at use they saw
+(:func:`fleet.analysis.sim.phase_fit.measured_timing`); ``model_rms_m`` is the RMS
+distance between the true and the simulated positions over the run. The guard (fence,
+separation) is not in the model: where it acts, the two part.
 """
 
 from __future__ import annotations
@@ -172,11 +175,18 @@ def _live_view(
 
 
 def simulate_like(
-    cfg: FleetConfig, traj: Trajectories, delays: dict[tuple[str, str], float]
+    cfg: FleetConfig,
+    traj: Trajectories,
+    delays: dict[tuple[str, str], float],
+    links: list[dict[str, Any]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The model run of the module doc: ``(t, pos)`` on the truth's time grid from the
-    first motion, or None when nothing moved."""
-    from fleet.analysis.sim import SimProblem, simulate
+    first motion, or None when nothing moved. ``delays``: each link's mean age at use;
+    ``links``: :meth:`DemoObserver.link_report` (its latencies and clock offsets; without
+    it a link's transport delay is taken as its age less half a period)."""
+    from fleet.analysis.sim import SimProblem
+    from fleet.analysis.sim.phase_fit import measured_timing
+    from fleet.analysis.sim.ticks import LoopSpec, RobotTiming, simulate_ticks
 
     start = traj.start_time()
     if start is None:
@@ -187,15 +197,26 @@ def simulate_like(
     if t.size < 2 or t[-1] <= 0:
         return None
     problem = SimProblem.from_config(cfg)
-    index = cfg.index
+    index, n, T = cfg.index, len(cfg.robots), 1.0 / cfg.fleet.rate_hz
+    ages = {(index[dst], index[src]): age for (src, dst), age in delays.items()}
+    seen = {(index[lk["to"]], index[lk["from"]]): lk for lk in links or ()}
+    latencies = {k: lk["latency_ms"] / 1e3 for k, lk in seen.items()
+                 if k in ages and isinstance(lk.get("latency_ms"), int | float)}
+    offsets = {k: lk["clock_offset_ms"] / 1e3 for k, lk in seen.items()
+               if isinstance(lk.get("clock_offset_ms"), int | float)}
+    transport, clock_error, phases, _ = measured_timing(n, T, ages, latencies, offsets)
     d = problem.delays.copy()
-    for (src, dst), tau in delays.items():
-        d[index[dst], index[src]] = tau
+    for (i, j), age in ages.items():
+        d[i, j] = transport.get((i, j), max(0.0, age - 0.5 * T))
     problem = dataclasses.replace(
         problem, x0=traj.pos[k0].copy(), v0=traj.vel[k0].copy(), delays=d
     )
-    result = simulate(
-        problem, duration=float(t[-1]), sampled_rate_hz=cfg.fleet.rate_hz, output_dt=0.01
+    # the encoder reports half a period before a tick, the tag's fix read by the 10 Hz
+    # poller half its period after it was measured (both on clocks of their own)
+    timing = [RobotTiming(float(p), 0.5 * T, 0, 0.25 * T, 0.05) for p in phases]
+    result, _ = simulate_ticks(
+        problem, LoopSpec.from_config(cfg), duration=float(t[-1]), timing=timing,
+        clock_error=clock_error, output_dt=0.01,
     )
     sim_t = result.t
     pos = np.stack(
@@ -467,7 +488,7 @@ def _finish(
         for lk in links if lk["age_ms"] is not None and lk["age_ms"] >= 0
     }
     measured_verdict = _verdict_for(cfg, measured)
-    model = simulate_like(cfg, traj, measured)
+    model = simulate_like(cfg, traj, measured, links)
     model_rms = None
     model_diverged = False
     if model is not None:

@@ -174,6 +174,13 @@ def render_suggestion(s: Suggestion, out: Console) -> None:
 def render_sim(r: dict[str, Any], out: Console, source: str) -> None:
     verdict = "[bold green]converged[/]" if r["converged"] else "[bold red]did not converge[/]"
     out.print(f"[bold]{source}[/]: {verdict}")
+    model = r.get("model")
+    if model == "as_built":
+        out.print(escape(f"model: the loop as built, {r['method']} (--ideal: the paper's "
+                         "system (14))"))
+    elif model == "ideal":
+        out.print(escape(f"model: the paper's system (14), {r['method']} (without --ideal: "
+                         "the loop as built)"))
     t = Table()
     t.add_column("robot")
     t.add_column("final position (m)", justify="right")

@@ -1,6 +1,11 @@
-"""The simulator of the paper's system (14) under delay and noise: :func:`simulate`.
+"""The simulators: :func:`simulate_ticks`, the loop as built (the agents' ticks,
+controller, limits, wheels and filter: :mod:`fleet.analysis.sim.ticks`), and
+:func:`simulate`, the paper's system (14) under delay and noise.
 
-May import `fleet.config`, `fleet.errors` and `fleet.analysis.stability`/`topology` only.
+The paper's system may import `fleet.config`, `fleet.errors` and
+`fleet.analysis.stability`/`topology` only; the loop as built also the control code it
+drives (`fleet.control`) and the as-built model it shares its plant with
+(`fleet.analysis.loop_model`, `asbuilt`).
 """
 
 from fleet.analysis.sim.engine import simulate
@@ -13,15 +18,20 @@ from fleet.analysis.sim.problem import (
     noise_from_config,
 )
 from fleet.analysis.sim.result import SimResult, spread
+from fleet.analysis.sim.ticks import LoopSpec, RobotTiming, robot_timings, simulate_ticks
 
 __all__ = [
     "MAX_DT",
+    "LoopSpec",
     "NoiseMode",
     "NoiseSpec",
+    "RobotTiming",
     "SelfDelay",
     "SimProblem",
     "SimResult",
     "noise_from_config",
+    "robot_timings",
     "simulate",
+    "simulate_ticks",
     "spread",
 ]
