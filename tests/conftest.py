@@ -8,6 +8,7 @@ pyserial URL). Without the options the same tests run against the emulator.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +17,66 @@ from typing import Any
 import pytest
 
 PHYSICAL_DEMO_S = 15.0
+TESTS = Path(__file__).resolve().parent
+
+# The suite runs in two pytest-xdist workers (pyproject.toml: -n 2 --dist loadgroup).
+# Tests that start fleets, sessions, ptys or threads with deadlines all go to one worker,
+# one after another, as they ran before; these modules compute only (numbers, files,
+# parsers, short CLI runs without timing) and go to the other, which lowers its own CPU
+# priority to the least (nice 19) before its first test, so it takes only the cycles the
+# fleet tests leave idle and never competes with their real-time loops.
+COMPUTE_ONLY = frozenset({
+    "analysis/test_asbuilt_cap.py", "analysis/test_damping.py",
+    "analysis/test_formation.py", "analysis/test_gain_design.py",
+    "analysis/test_loop_model.py", "analysis/test_margin_vs_sim.py",
+    "analysis/test_paper_numbers.py", "analysis/test_simulate.py",
+    "analysis/test_stability.py", "analysis/test_step_response.py",
+    "cli/test_bad_input.py", "cli/test_cli.py", "cli/test_sim_says.py",
+    "cli/test_unit_keys.py",
+    "config/test_config.py", "config/test_write.py",
+    "control/test_controller.py", "control/test_safety.py",
+    "docs/test_reference.py",
+    "firmware_iface/test_anchor_matching.py", "firmware_iface/test_c_protocol.py",
+    "firmware_iface/test_framing.py",
+    "net/test_messages.py",
+    "ops/test_launch_plan.py",
+    "recording/test_mcap_read.py", "recording/test_replay_check.py",
+    "report/test_plotting.py",
+    "security/test_acl.py", "security/test_certs.py", "security/test_hostile_names.py",
+    "security/test_security_cli.py", "security/test_zenoh_config.py",
+    "test_layers.py",
+})
+_NICE = 19
+
+
+def _compute_only(item: pytest.Item) -> bool:
+    try:
+        rel = Path(str(item.path)).resolve().relative_to(TESTS).as_posix()
+    except ValueError:
+        return False
+    return rel in COMPUTE_ONLY
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group("compute" if _compute_only(item) else "fleet"))
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return  # one process runs everything: nothing to keep apart
+    niced = os.getpriority(os.PRIO_PROCESS, 0) >= _NICE
+    if _compute_only(item):
+        if not niced:
+            os.setpriority(os.PRIO_PROCESS, 0, _NICE)
+    elif niced:
+        # A fleet test in the worker that ran computations (the two groups shared a
+        # worker): back to normal priority, which needs the right to raise it.
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, 0)
+        except PermissionError:
+            pytest.fail("this worker runs at nice 19 and cannot go back for a fleet test: "
+                        "run the suite with -n 2 --dist loadgroup, or in one process with -n 0")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

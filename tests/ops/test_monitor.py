@@ -159,7 +159,7 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
         pytest.approx(margin, rel=1e-9)
     assert v["stable"] is True and (v["delay_input"], v["plant"]) == ("age_at_use", "as_built")
     assert v["delay_scale_margin"] == pytest.approx(margin, rel=1e-3)
-    assert v["exact_tau_max"] == pytest.approx(0.15779, rel=1e-3)
+    assert v["exact_tau_max"] == pytest.approx(0.18517, rel=1e-3)  # k3 = 1
     assert v["share"] == pytest.approx(1 / margin, rel=1e-3)
     assert v["colour"] == "yellow"  # 1 / 1.309 = 0.76 of the margin
     assert len(snap["links"]) == len(cfg.directed_links())
@@ -168,9 +168,9 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
         assert lk["delay_ms"] == pytest.approx(lk["configured_s"] * 1e3)
         assert lk["age_ms"] == pytest.approx(lk["configured_s"] * 1e3 + 10.0)
         assert lk["share"] == v["share"]
-        assert lk["uniform_share"] == pytest.approx(lk["configured_s"] / 0.15779, rel=1e-3)
+        assert lk["uniform_share"] == pytest.approx(lk["configured_s"] / 0.18517, rel=1e-3)
         assert lk["colour_share"] == max(lk["share"], lk["uniform_share"])
-        assert lk["colour"] == "yellow"  # the fleet's share; at most 82 / 158 ms uniform
+        assert lk["colour"] == "yellow"  # the fleet's share; at most 82 / 185 ms uniform
     for rid, r in snap["robots"].items():
         assert r["state"] == "driving"
         assert r["jitter_p99_ms"] == 0.8 and r["processing_p99_ms"] == 1.2

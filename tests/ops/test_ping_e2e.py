@@ -143,7 +143,9 @@ def test_strict_arming_keeps_a_fleet_with_too_slow_links_still(tmp_path: Path) -
     report = json.loads(pings[0].stdout)
     assert report["stable"] is False and report["delay_scale_margin"] < 1.0
     for row in report["links"]:
-        # (accuracy is tests/net/test_survey.py's; here 4 agents and the emulator load it)
+        # (accuracy is tests/net/test_survey.py's; here 4 agents and the emulator load it:
+        # the best sample is the link's fixed delay, the median once ran 62 ms over it
+        # on a loaded machine - the scheduling of that moment, not the survey's error)
         assert row["lost"] == 0, row
         assert 400.0 <= row["one_way_stats_ms"]["median"] < 405.0, row
     traj = read_truth(tmp_path / "run" / "truth.jsonl", cfg.robot_ids)
