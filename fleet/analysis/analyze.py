@@ -50,7 +50,7 @@ def plant_report(cfg: FleetConfig, model: PlantModel) -> dict[str, Any]:
 
 
 def _as_built_delays(cfg: FleetConfig, topo: Topology, ideal_margin: float) -> dict[str, Any]:
-    from fleet.analysis.asbuilt import config_verdict
+    from fleet.analysis.asbuilt_sparse import fleet_config_verdict as config_verdict
 
     v = config_verdict(cfg, topo, ideal_margin)
     return {

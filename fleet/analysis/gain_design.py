@@ -93,7 +93,7 @@ def evaluate(topo: Topology, cfg: FleetConfig, k1: float, k2: float) -> Candidat
 
 def _as_built(topo: Topology, cfg: FleetConfig, c: Candidate) -> Candidate:
     """``c`` with its margin on the loop as built (the continuous one kept beside it)."""
-    from fleet.analysis.asbuilt import config_verdict
+    from fleet.analysis.asbuilt_sparse import fleet_config_verdict as config_verdict
 
     v = config_verdict(cfg.with_gains(c.k1, c.k2), topo, c.margin)
     margin = math.inf if v.capped else v.delay_scale_margin
