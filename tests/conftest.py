@@ -32,7 +32,7 @@ COMPUTE_ONLY = frozenset({
     "analysis/test_paper_numbers.py", "analysis/test_simulate.py",
     "analysis/test_stability.py", "analysis/test_step_response.py",
     "cli/test_bad_input.py", "cli/test_cli.py", "cli/test_sim_says.py",
-    "cli/test_unit_keys.py",
+    "cli/test_suggest_write.py", "cli/test_unit_keys.py",
     "config/test_config.py", "config/test_write.py",
     "control/test_controller.py", "control/test_safety.py",
     "docs/test_reference.py",

@@ -67,6 +67,13 @@ def _add_analyze(sub: Any) -> None:
         help="also search gains (k1, k2) with a larger margin, on the model --plant names",
     )
     an.add_argument(
+        "--write",
+        metavar="F",
+        help="--suggest: write the fleet file with the suggested gains to F (a new file: "
+        "the --config file itself is refused); nothing is written when no gains are "
+        "better",
+    )
+    an.add_argument(
         "--min-decay",
         type=positive(float),
         metavar="RATE",
@@ -163,6 +170,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from fleet.report.render import render_analysis, render_suggestion
 
     cfg = load(args)
+    if args.write is not None:
+        _check_write(args)
     if args.self_delay:
         cfg = cfg.model_copy(
             update={"fleet": cfg.fleet.model_copy(update={"self_delay": args.self_delay})}
@@ -188,6 +197,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
                 plant=plant,
             )
         report["suggested_gains"] = suggestion_json(suggestion)
+        if args.write is not None:
+            report["suggested_gains"]["written"] = _write_suggestion(cfg, suggestion, args.write)
     if args.json:
         emit_json(report, units=True)
     else:
@@ -195,7 +206,32 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         render_analysis(report, out, source=str(args.config))
         if suggestion is not None:
             render_suggestion(suggestion, out)
+            if args.write is not None:
+                written = report["suggested_gains"]["written"]
+                out.print(f"wrote {written}" if written else
+                          f"no better gains: {args.write} not written")
     return EXIT_OK if configured_delays_stable(report) else EXIT_UNSTABLE
+
+
+def _check_write(args: argparse.Namespace) -> None:
+    """``--write F``: only with --suggest, a writable new file, not the fleet file."""
+    if not args.suggest:
+        raise ConfigError("--write", str(args.write), "goes with --suggest; add --suggest")
+    if Path(args.write).resolve() == Path(args.config).resolve():
+        raise ConfigError("--write", str(args.write),
+                          "is the --config file itself; give a new file name")
+    check_output(args.write, "--write")
+
+
+def _write_suggestion(cfg: FleetConfig, s: Suggestion, path: str) -> str | None:
+    """The fleet file with the suggested gains (k3 and everything else as configured)
+    written to ``path``; its path, or None when no gains were better."""
+    from fleet.config import to_toml
+
+    if s.best is None:
+        return None
+    Path(path).write_text(to_toml(cfg.with_gains(s.best.k1, s.best.k2)), encoding="utf-8")
+    return str(path)
 
 
 def peak_speed_sim(cfg: FleetConfig) -> float:
