@@ -28,6 +28,11 @@ Method, in three steps:
    (0.39 m), but the 95 % stays about 0.7 m either way: with 3 ranges left for 2
    unknowns a wrong subset can fit as well as the right one.
 
+Cost: what the linear start derives from the anchors alone (their spread's rank and
+plane, the linear system's matrix) is kept per anchor set, and each accepted step's
+distances serve the next Jacobian; both give the same bits as computing them afresh
+(``tests/sim_hw/test_same_outputs.py`` holds the plain form), in fewer numpy calls.
+
 Inputs are plain sequences or numpy arrays in metres; this module knows nothing of
 ``fleet.toml`` (pass ``[a.pos for a in config.uwb.anchors]``).
 """
@@ -110,46 +115,102 @@ def _rank(centred: FloatArray) -> tuple[int, FloatArray]:
     return int(np.sum(s > _FLAT * scale)), vt
 
 
-def _linear_start(a: FloatArray, r: FloatArray, z: float | None, below: bool) -> FloatArray:
-    if z is not None:
-        # Known height: reduce to horizontal ranges, solve x, y only.
-        h2 = r**2 - (z - a[:, 2]) ** 2
+@dataclass(frozen=True, slots=True)
+class _Geometry:
+    """What the linear start needs of the anchors alone, worked out once per anchor set.
+
+    An emulated tag solves ten fixes a second against the same four anchors; these are
+    the very arrays the start would compute each time, so caching them changes no bit
+    of the answer. ``rank`` is of the anchors' spread in 3-D (of their x, y with a known
+    height); ``matrix`` the linear system's (``-2`` times the centred coordinates);
+    ``sq_centred`` their centred squared norms; ``basis`` and ``normal`` the plane of
+    coplanar anchors (``normal`` pointing down), else None.
+    """
+
+    mean: FloatArray
+    rank: int
+    matrix: FloatArray | None
+    sq_centred: FloatArray | None
+    q: FloatArray | None
+    basis: FloatArray | None
+    normal: FloatArray | None
+
+
+_GEOMETRY_CACHE: dict[tuple[bytes, tuple[int, ...], bool], _Geometry] = {}
+_GEOMETRY_CACHE_MAX: Final = 512
+
+
+def _geometry(a: FloatArray, known_z: bool) -> _Geometry:
+    key = (a.tobytes(), a.shape, known_z)
+    geometry = _GEOMETRY_CACHE.get(key)
+    if geometry is None:
+        geometry = _make_geometry(a, known_z)
+        if len(_GEOMETRY_CACHE) >= _GEOMETRY_CACHE_MAX:
+            _GEOMETRY_CACHE.clear()  # a caller cycling through many anchor sets
+        _GEOMETRY_CACHE[key] = geometry
+    return geometry
+
+
+def _make_geometry(a: FloatArray, known_z: bool) -> _Geometry:
+    if known_z:
         q = a[:, :2]
-        c = q - q.mean(axis=0)
+        mean = q.mean(axis=0)
+        c = q - mean
         rank, _ = _rank(c)
         if rank < 2:
-            raise MultilaterationError("the anchors are collinear seen from above; x, y unknown")
+            return _Geometry(mean, rank, None, None, None, None, None)
         qq = np.sum(q**2, axis=1)
-        rhs = (h2 - h2.mean()) - (qq - qq.mean())
-        xy, *_ = np.linalg.lstsq(-2.0 * c, rhs, rcond=None)
-        return np.array([xy[0], xy[1], z])
-
+        return _Geometry(mean, rank, -2.0 * c, qq - qq.mean(), None, None, None)
     mean = a.mean(axis=0)
     c = a - mean
     rank, vt = _rank(c)
-    rr = r**2
     if rank == 3:
         aa = np.sum(c**2, axis=1)
-        rhs = (rr - rr.mean()) - (aa - aa.mean())
-        p, *_ = np.linalg.lstsq(-2.0 * c, rhs, rcond=None)
-        return np.asarray(p + mean, dtype=np.float64)
+        return _Geometry(mean, rank, -2.0 * c, aa - aa.mean(), None, None, None)
     if rank < 2:
-        raise MultilaterationError("the anchors are collinear; the position is not determined")
-    # Coplanar anchors: in-plane coordinates linearly, the offset from the mean range.
+        return _Geometry(mean, rank, None, None, None, None, None)
     basis = vt[:2]
     normal = vt[2]
     q = c @ basis.T
     qq = np.sum(q**2, axis=1)
-    rhs = (rr - rr.mean()) - (qq - qq.mean())
-    uv, *_ = np.linalg.lstsq(-2.0 * (q - q.mean(axis=0)), rhs, rcond=None)
-    offset2 = float(np.mean(rr - np.sum((q - uv) ** 2, axis=1)))
-    h = math.sqrt(max(offset2, 0.0))
     if normal[2] > 0:
         normal = -normal
+    return _Geometry(
+        mean, rank, -2.0 * (q - q.mean(axis=0)), qq - qq.mean(), q, basis, normal
+    )
+
+
+def _linear_start(a: FloatArray, r: FloatArray, z: float | None, below: bool) -> FloatArray:
+    g = _geometry(a, z is not None)
+    if z is not None:
+        # Known height: reduce to horizontal ranges, solve x, y only.
+        if g.rank < 2:
+            raise MultilaterationError("the anchors are collinear seen from above; x, y unknown")
+        assert g.matrix is not None and g.sq_centred is not None
+        h2 = r**2 - (z - a[:, 2]) ** 2
+        rhs = (h2 - h2.mean()) - g.sq_centred
+        xy, *_ = np.linalg.lstsq(g.matrix, rhs, rcond=None)
+        return np.array([xy[0], xy[1], z])
+
+    rr = r**2
+    if g.rank == 3:
+        assert g.matrix is not None and g.sq_centred is not None
+        rhs = (rr - rr.mean()) - g.sq_centred
+        p, *_ = np.linalg.lstsq(g.matrix, rhs, rcond=None)
+        return np.asarray(p + g.mean, dtype=np.float64)
+    if g.rank < 2:
+        raise MultilaterationError("the anchors are collinear; the position is not determined")
+    # Coplanar anchors: in-plane coordinates linearly, the offset from the mean range.
+    assert g.matrix is not None and g.sq_centred is not None
+    assert g.q is not None and g.basis is not None and g.normal is not None
+    rhs = (rr - rr.mean()) - g.sq_centred
+    uv, *_ = np.linalg.lstsq(g.matrix, rhs, rcond=None)
+    offset2 = float(np.mean(rr - np.sum((g.q - uv) ** 2, axis=1)))
+    h = math.sqrt(max(offset2, 0.0))
     side = 1.0 if below else -1.0
-    if abs(normal[2]) < 1e-12:
+    if abs(g.normal[2]) < 1e-12:
         side = 1.0
-    return np.asarray(mean + uv @ basis + side * h * normal, dtype=np.float64)
+    return np.asarray(g.mean + uv @ g.basis + side * h * g.normal, dtype=np.float64)
 
 
 # Gauss-Newton stops once a step moves the tag less than this: a nanometre is far below
@@ -164,66 +225,73 @@ def _distances(p: FloatArray, a: FloatArray) -> FloatArray:
     return out
 
 
-def _gauss_newton_step(jac: FloatArray, residual: FloatArray) -> FloatArray:
+def _gauss_newton_step(unit: FloatArray, residual: FloatArray) -> FloatArray:
+    # ``unit`` is minus the Jacobian: negating both factors of each product changes no
+    # bit, so J^T J and J^T (-residual) are computed from it as they are.
     # The normal equations are a third of lstsq's cost for these 3- or 2-column systems;
     # lstsq (SVD) only where they are singular, as with a tag at the anchors' height.
-    jt = jac.T
+    ut = unit.T
     try:
-        return np.asarray(np.linalg.solve(jt @ jac, jt @ -residual), dtype=np.float64)
+        return np.asarray(np.linalg.solve(ut @ unit, ut @ residual), dtype=np.float64)
     except np.linalg.LinAlgError:
-        step, *_ = np.linalg.lstsq(jac, -residual, rcond=None)
+        step, *_ = np.linalg.lstsq(-unit, -residual, rcond=None)
         return np.asarray(step, dtype=np.float64)
 
 
 def _refine(
     a: FloatArray, r: FloatArray, p0: FloatArray, fixed_z: bool, max_iterations: int
-) -> tuple[FloatArray, int]:
-    free = slice(0, 2) if fixed_z else slice(0, 3)
+) -> tuple[FloatArray, FloatArray, int]:
+    """The refined position, the distances from it to the anchors, the iterations.
+
+    Each accepted trial's distances serve the next iteration's Jacobian, rather than
+    being computed again from the same position.
+    """
     p = p0.copy()
-
-    def cost(x: FloatArray) -> float:
-        e = r - _distances(x, a)
-        return float(e @ e)
-
-    current = cost(p)
+    d = p - a
+    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    e = r - dist
+    current = float(e @ e)
     iterations = 0
     for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported to the caller
-        d = p - a
-        dist = np.sqrt(np.einsum("ij,ij->i", d, d))
-        dist = np.where(dist < 1e-12, 1e-12, dist)
-        residual = r - dist
-        jac = -(d / dist[:, None])[:, free]
-        step = _gauss_newton_step(jac, residual)
-        if not np.all(np.isfinite(step)):
+        safe = np.maximum(dist, 1e-12)
+        residual = r - safe
+        unit = d / safe[:, None]
+        # A fresh C-ordered array, as the plain form's sliced Jacobian was.
+        step = _gauss_newton_step(unit[:, :2].copy() if fixed_z else unit, residual)
+        components = step.tolist()
+        if not all(math.isfinite(x) for x in components):
             break
-        full = np.zeros(3)
-        full[free] = step
+        full = np.array([components[0], components[1], 0.0]) if fixed_z else step
         size = math.sqrt(float(full @ full))
         if size < max(_STEP_TOL_M, 1e-12 * math.sqrt(float(p @ p))):
             break  # converged: the line search would only halve a round-off step
         t = 1.0
         while t > 1e-6:
-            trial = p + t * full
-            trial_cost = cost(trial)
+            trial = p + full if t == 1.0 else p + t * full
+            trial_d = trial - a
+            trial_dist = np.sqrt(np.einsum("ij,ij->i", trial_d, trial_d))
+            trial_e = r - trial_dist
+            trial_cost = float(trial_e @ trial_e)
             if trial_cost <= current:
                 break
             t *= 0.5
         else:
             break  # no descent left: at the minimum to round-off
         p, previous, current = trial, current, trial_cost
+        d, dist = trial_d, trial_dist
         if t * size < max(_STEP_TOL_M, 1e-12 * math.sqrt(float(p @ p))):
             break
         if previous - current <= 1e-30:
             break
-    return p, iterations
+    return p, dist, iterations
 
 
 def _solve(
     a: FloatArray, r: FloatArray, z: float | None, below: bool, max_iterations: int
 ) -> tuple[FloatArray, float, int]:
     p0 = _linear_start(a, r, z, below)
-    p, iterations = _refine(a, r, p0, z is not None, max_iterations)
-    residual = r - _distances(p, a)
+    p, dist, iterations = _refine(a, r, p0, z is not None, max_iterations)
+    residual = r - dist
     return p, float(np.sqrt(np.mean(residual**2))), iterations
 
 
@@ -250,7 +318,7 @@ def multilaterate(
     p, rms, iterations = _solve(a, r, z, below_anchors, max_iterations)
     used = tuple(range(n))
     dropped: tuple[int, ...] = ()
-    flat_3d = z is None and _rank(a - a.mean(axis=0))[0] < 3
+    flat_3d = z is None and _geometry(a, False).rank < 3
     if outlier_rms_m is not None and rms > outlier_rms_m and n >= unknowns + 2 and not flat_3d:
         best: tuple[float, int, FloatArray, int] | None = None
         for k in range(n):

@@ -7,9 +7,9 @@ every one is a thread switch and a hand-off of the interpreter's lock (measured 
 ``tools/bench/bench_emulator.py``; ``docs/scaling.md``). :class:`DeviceLoop` runs the same
 devices' turns from one thread: one ``epoll`` over every device's pty and a wake pipe,
 each device's own timers (:meth:`~sim_hw.pty_device.PtyDevice._next_due_ns`) kept in a
-table, and, if it is given a world, that world's real-time steps
-(:class:`~sim_hw.world.RealtimeSchedule`), taken before any device turn so that every
-device reads a world that is up to date.
+heap (so a turn costs what is due, not the size of the fleet), and, if it is given a
+world, that world's real-time steps (:class:`~sim_hw.world.RealtimeSchedule`), taken
+before any device turn so that every device reads a world that is up to date.
 
 A device joins with ``device.serve_on(loop)`` before its ``start()``; its control
 operations (unplug, freeze, stop...) reach the loop through the shared wake pipe, and
@@ -36,6 +36,8 @@ The loop is a stand-in for :class:`~sim_hw.world.WorldClock`: ``start``, ``stop`
 from __future__ import annotations
 
 import contextlib
+import heapq
+import itertools
 import logging
 import os
 import select
@@ -65,13 +67,67 @@ _Device = PtyDevice[Any]
 class _Slot:
     """What the loop keeps per device: the fd it registered and when it is next due."""
 
-    __slots__ = ("device", "due_ns", "fd", "generation")
+    __slots__ = ("alive", "device", "due_ns", "fd", "generation", "order")
+
+    _joined = itertools.count()
 
     def __init__(self, device: _Device) -> None:
         self.device = device
+        self.order = next(self._joined)
         self.fd: int | None = None
         self.generation = -1
         self.due_ns: int | None = None
+        self.alive = True
+
+
+class _Timers:
+    """The slots' next due times in a heap, so that a turn costs what is due, not the fleet.
+
+    A slot's entry is pushed each time its due time is set; entries whose time is no
+    longer the slot's (or whose slot was let go) are dropped when they reach the top.
+    With 64 devices a turn would otherwise look at every slot twice (for the timeout and
+    for what is due), thousands of times a second.
+    """
+
+    __slots__ = ("_count", "_heap")
+
+    def __init__(self) -> None:
+        self._heap: list[tuple[int, int, _Slot]] = []
+        self._count = itertools.count()
+
+    def set(self, slot: _Slot, due_ns: int | None) -> None:
+        if due_ns is not None and due_ns != slot.due_ns:
+            heapq.heappush(self._heap, (due_ns, next(self._count), slot))
+        slot.due_ns = due_ns
+
+    def _drop_stale(self) -> None:
+        heap = self._heap
+        while heap:
+            due, _, slot = heap[0]
+            if slot.alive and slot.due_ns == due:
+                return
+            heapq.heappop(heap)
+
+    def next_ns(self) -> int | None:
+        """The earliest due time of a live slot, None if no slot has one."""
+        self._drop_stale()
+        return self._heap[0][0] if self._heap else None
+
+    def pop_due(self, now_ns: int) -> list[_Slot]:
+        """The live slots due at ``now_ns`` (each once), taken off the heap."""
+        heap = self._heap
+        due: list[_Slot] = []
+        while heap and heap[0][0] <= now_ns:
+            at, _, slot = heapq.heappop(heap)
+            if slot.alive and slot.due_ns == at:
+                # Taken: the turn sets the next time, even if it is this one again.
+                slot.due_ns = None
+                due.append(slot)
+        return due
+
+
+def _order(slot: _Slot) -> int:
+    return slot.order
 
 
 class DeviceLoop(ThreadRunner):
@@ -108,6 +164,7 @@ class DeviceLoop(ThreadRunner):
         self._slots: dict[_Device, _Slot] = {}
         self._joining: list[_Device] = []
         self._wake_r, self._wake_w = -1, -1
+        self._timers = _Timers()
         self.ticks = 0
 
     # ------------------------------------------------------------- lifecycle
@@ -178,39 +235,41 @@ class DeviceLoop(ThreadRunner):
     def _serve(self, ep: select.epoll, waiter: select.epoll) -> None:
         by_fd: dict[int, _Slot] = {}
         active: list[_Slot] = []
+        timers = self._timers = _Timers()
         wake_r = self._wake_r
         while not self._stop.is_set():
-            timeout = self._timeout(active)
+            timeout = self._timeout(timers)
             events = waiter.poll(timeout)
             if waiter is not ep:
                 events += ep.poll(0)
             if self._schedule is not None:
                 self._step_world()
-            ready: set[_Slot] = set()
+            # Slots with input, or touched by an operation: both read what is there.
+            readable: set[_Slot] = set()
             for fd, _ in events:
                 if fd == wake_r:
                     os.read(wake_r, 4096)
-                    ready |= self._run_ops(ep, by_fd, active)
-                    active = [s for s in active if s.device in self._slots]
+                    readable |= self._run_ops(ep, by_fd, active)
+                    active = [s for s in active if s.alive]
                 else:
                     slot = by_fd.get(fd)
                     if slot is not None:
-                        ready.add(slot)
-            now = time.monotonic_ns()
-            ended: list[_Slot] = []
-            for slot in active:
-                due = slot in ready or (slot.due_ns is not None and slot.due_ns <= now)
-                if due and not self._turn(slot, slot in ready and slot.fd is not None, ep, by_fd):
-                    ended.append(slot)
-            if ended:
-                active = [s for s in active if s not in ended]
+                        readable.add(slot)
+            turns = set(readable)
+            turns.update(timers.pop_due(time.monotonic_ns()))
+            # In the order the devices joined, as a scan of every slot would take them.
+            for slot in sorted(turns, key=_order) if len(turns) > 1 else turns:
+                if slot.alive and not self._turn(
+                    slot, slot in readable and slot.fd is not None, ep, by_fd
+                ):
+                    active.remove(slot)
 
-    def _timeout(self, active: list[_Slot]) -> float:
+    def _timeout(self, timers: _Timers) -> float:
         if self.on_grid:
             assert self._schedule is not None
             return max(0.0, self._schedule.next_at - time.monotonic())
-        due = [s.due_ns for s in active if s.due_ns is not None]
-        wait_ns: float | None = min(due) - time.monotonic_ns() if due else None
+        due = timers.next_ns()
+        wait_ns: float | None = None if due is None else due - time.monotonic_ns()
         if self._schedule is not None:
             world_ns = (self._schedule.next_at + IDLE_WORLD_LAG_S - time.monotonic()) * 1e9
             wait_ns = world_ns if wait_ns is None else min(wait_ns, world_ns)
@@ -264,7 +323,7 @@ class DeviceLoop(ThreadRunner):
             device._turn(readable)
             if device.plug_generation != slot.generation:
                 self._register(slot, ep, by_fd)
-            slot.due_ns = device._next_due_ns()
+            self._timers.set(slot, device._next_due_ns())
         except Exception:  # as a device thread that crashed: this device ends, not the loop
             _log.exception("%s: emulated device stopped by an error", device._log_label())
             self._let_go(slot, ep, by_fd)
@@ -282,7 +341,7 @@ class DeviceLoop(ThreadRunner):
                 by_fd[master] = slot
                 slot.fd = master
             slot.generation = device.plug_generation
-        slot.due_ns = device._next_due_ns()
+        self._timers.set(slot, device._next_due_ns())
 
     @staticmethod
     def _unregister(slot: _Slot, ep: select.epoll, by_fd: dict[int, _Slot]) -> None:
@@ -296,6 +355,7 @@ class DeviceLoop(ThreadRunner):
         slot.fd = None
 
     def _let_go(self, slot: _Slot, ep: select.epoll, by_fd: dict[int, _Slot]) -> None:
+        slot.alive = False
         self._unregister(slot, ep, by_fd)
         with self._lock:
             self._slots.pop(slot.device, None)

@@ -368,7 +368,7 @@ class FleetEmulator:
         world, height = self.world, self.world.config.tag_height_m
 
         def source() -> tuple[float, float, float]:
-            x, y, _ = world.pose(i)
+            x, y = world.xy(i)
             return (x, y, height)
 
         return source

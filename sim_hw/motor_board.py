@@ -5,7 +5,7 @@ decoded with :class:`~firmware_iface.framing.FrameReader` and answered in arriva
 order from one serving thread, which owns every piece of board state, so no
 request handler needs a lock. Physics comes from a :class:`~sim_hw.world.World`:
 accepted setpoints go to :meth:`World.set_wheel_setpoints`, stops to
-:meth:`World.stop`, and encoder reports read :meth:`World.encoder_ticks`.
+:meth:`World.stop`, and encoder reports read :meth:`World.encoder_counts`.
 
 Behaviour, as the protocol asks: SETPOINT is not acknowledged (only NACKed when
 refused: ``BAD_VALUE`` for a non-finite speed or one above the board's limit,
@@ -184,6 +184,8 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
         # chosen at each change so that the count goes on from where it was
         self._reversed: frozenset[int] = frozenset()
         self._tick_offsets = [0, 0, 0]
+        # The last setpoint accepted from the chunk being handled (see _apply_setpoint).
+        self._pending_speeds: tuple[float, float, float] | None = None
 
         self.frames_sent = self.frames_dropped = self.frames_corrupted = 0
         self.frames_received = 0
@@ -197,7 +199,7 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
         self._last_feed_ns = now
         self._status_due_ns = now
         # After reset the wheels are stopped until the first setpoint (PROTOCOL.md 5).
-        self.world.stop(self.index)
+        self._stop_wheels()
 
     # ------------------------------------------------------- state for tests
 
@@ -280,6 +282,7 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
             for frame in self._rx.feed(chunk):
                 self.frames_received += 1
                 self._handle(frame, arrival_ns)
+            self._apply_setpoint()
         if not self._frozen.is_set():
             self._tick(time.monotonic_ns())
 
@@ -323,7 +326,7 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
 
     def _tick(self, now_ns: int) -> None:
         if not self._tripped and now_ns - self._last_feed_ns >= self._watchdog_ms * 1_000_000:
-            self.world.stop(self.index)
+            self._stop_wheels()
             self._tripped = True
             _log.debug("%s: watchdog tripped", self._name)
             self._send_status()
@@ -376,19 +379,42 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
             self._nack(frame, NackCode.ESTOPPED)
             return
         limit = self.max_wheel_speed_rad_s
-        if not all(math.isfinite(w) and abs(w) <= limit for w in speeds):
+        w0, w1, w2 = speeds
+        if not (
+            math.isfinite(w0) and math.isfinite(w1) and math.isfinite(w2)
+            and abs(w0) <= limit and abs(w1) <= limit and abs(w2) <= limit
+        ):
             self._nack(frame, NackCode.BAD_VALUE)
             return
-        self.world.set_wheel_setpoints(self.index, *speeds)
+        self._pending_speeds = speeds
         self._last_feed_ns = arrival_ns
         self._last_command_seq = frame.seq
         if self._tripped:
             self._tripped = False
             self._send_status()
 
+    def _apply_setpoint(self) -> None:
+        """Give the world the chunk's last accepted setpoint.
+
+        The world does not step while one chunk of input is handled (the loop steps it
+        between turns), so of several setpoints read at once only the last can move the
+        robot: the others are answered and feed the watchdog, but are not worked through
+        the limits for nothing. That matters most to a loop that fell behind, whose
+        ptys hold many setpoints each. An e-stop in the chunk cancels what came before it,
+        and anything the board sends applies the pending one first (:meth:`_emit`).
+        """
+        speeds = self._pending_speeds
+        if speeds is not None:
+            self._pending_speeds = None
+            self.world.set_wheel_setpoints(self.index, *speeds)
+
+    def _stop_wheels(self) -> None:
+        self._pending_speeds = None
+        self.world.stop(self.index)
+
     def _on_estop(self, frame: Frame, message: Estop) -> None:
         if message.action == EstopAction.ENGAGE:
-            self.world.stop(self.index)
+            self._stop_wheels()
             changed = not self._estopped
             self._estopped = True
         else:
@@ -436,13 +462,13 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
         self._status_due_ns = time.monotonic_ns() + int(self.status_period_s * 1e9)
 
     def _send_encoder_report(self) -> None:
-        ticks = self.world.encoder_ticks(self.index)
+        ticks = self.world.encoder_counts(self.index)
         sample_us = self._now_us()
         if self._reversed or any(self._tick_offsets):
-            out = tuple(self._reported_tick(k, int(ticks[k])) for k in range(3))
+            out = tuple(self._reported_tick(k, ticks[k]) for k in range(3))
             self._emit(EncoderReport((out[0], out[1], out[2]), sample_us))
             return
-        self._emit(EncoderReport((int(ticks[0]), int(ticks[1]), int(ticks[2])), sample_us))
+        self._emit(EncoderReport(ticks, sample_us))
 
     def _reported_tick(self, wheel: int, true: int) -> int:
         sign = -1 if wheel in self._reversed else 1
@@ -452,6 +478,9 @@ class EmulatedMotorBoard(PtyDevice[OutputFaults]):
         return (self.board_ns() // 1000) & _U32
 
     def _emit(self, message: Message) -> None:
+        # Whatever the board says follows the setpoints before it, as it did one by one:
+        # a client that hears the STATUS of a first setpoint finds the world driven.
+        self._apply_setpoint()
         seq = self._seq
         self._seq = (seq + 1) & 0xFFFF
         self._send_bytes(encode_message(message, seq, self._now_us()), message.TYPE)

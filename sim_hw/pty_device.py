@@ -137,6 +137,8 @@ class PtyDevice(Generic[F]):
         self._loop: DeviceServer | None = None
         # Bumped at every plug and unplug: a shared loop re-registers the new master.
         self.plug_generation = 0
+        output = self._names.output
+        self._counters = (f"{output}_sent", f"{output}_dropped", f"{output}_corrupted")
 
     # ------------------------------------------------------------- lifecycle
 
@@ -368,8 +370,7 @@ class PtyDevice(Generic[F]):
 
     def _send_bytes(self, data: bytes, key: int | None) -> None:
         """Queue ``data`` (one frame or answer, ``key`` for the faults) through the faults."""
-        output = self._names.output
-        sent, dropped, corrupted = f"{output}_sent", f"{output}_dropped", f"{output}_corrupted"
+        sent, dropped, corrupted = self._counters
         with self._lock:
             faults = self._byte_faults
             counted = faults.active and faults._covers(key)

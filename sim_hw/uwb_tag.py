@@ -160,6 +160,11 @@ class EmulatedUwbTag(PtyDevice[AnswerFaults]):
         for units in (active_rate_units, stationary_rate_units):
             if not RATE_MIN_UNITS <= units <= RATE_MAX_UNITS:
                 raise ValueError(f"update rate {units} x 100 ms is outside 1..600")
+        # What the tag sends of its anchors, whole millimetres, worked out once.
+        self._anchors_mm = np.round(self._anchors * 1000.0) / 1000.0
+        self._anchor_positions = tuple(
+            Position(float(x), float(y), float(z), 100) for x, y, z in self._anchors_mm
+        )
         # The temporary directory is made in start(), so a tag used only through
         # measure() leaves nothing behind.
         super().__init__(name, link_dir, AnswerFaults())
@@ -309,19 +314,18 @@ class EmulatedUwbTag(PtyDevice[AnswerFaults]):
         chosen = np.argsort(distances, kind="stable")[: self.max_ranges]
         # The tag sends whole millimetres; solve from what it sends.
         measured_mm = np.round(measured * 1000.0) / 1000.0
-        anchors_mm = np.round(self._anchors * 1000.0) / 1000.0
-        fix = multilaterate(anchors_mm[chosen], measured_mm[chosen], below_anchors=True)
-        quality = int(np.clip(round(100.0 - 400.0 * fix.residual_rms_m), 0, 100))
+        fix = multilaterate(self._anchors_mm[chosen], measured_mm[chosen], below_anchors=True)
+        quality = min(max(round(100.0 - 400.0 * fix.residual_rms_m), 0), 100)
+        distance_m = measured_mm.tolist()
+        range_q = np.where(nlos, nlos_q, los_q).tolist()
         ranges = tuple(
             AnchorRange(
                 address=self._addresses[i],
-                distance_m=float(measured_mm[i]),
-                quality=int(nlos_q[i] if nlos[i] else los_q[i]),
-                anchor=Position(
-                    float(anchors_mm[i, 0]), float(anchors_mm[i, 1]), float(anchors_mm[i, 2]), 100
-                ),
+                distance_m=distance_m[i],
+                quality=range_q[i],
+                anchor=self._anchor_positions[i],
             )
-            for i in chosen
+            for i in chosen.tolist()
         )
         report = LocationReport(Position(*fix.position, quality=quality), ranges)
         with self._lock:

@@ -348,9 +348,14 @@ class World:
         )
         self._J = wheel_matrix(cfg.wheel_angles_rad, cfg.wheel_base_m)
         self._J_inv = np.linalg.inv(self._J)
+        self._w_max = cfg.wheel_speed_limit_rad_s
+        self._ticks_per_rad = cfg.ticks_per_rev / (2.0 * math.pi)  # as _ticks has it
         self._time_s = 0.0
         self._lock = threading.RLock()
         self._ticked = threading.Condition(self._lock)
+        # Robots braking (s.braking set): a step skips the masking while there are none.
+        self._n_braking = 0
+        self._n = n
 
     # ---- queries
 
@@ -406,6 +411,23 @@ class World:
         with self._lock:
             return _ticks(self._s.angle[self._index(i)], self.config.ticks_per_rev)
 
+    def encoder_counts(self, i: int) -> tuple[int, int, int]:
+        """:meth:`encoder_ticks` as plain ints: the same counts, for the boards' reports."""
+        per_rad = self._ticks_per_rad
+        with self._lock:
+            a0, a1, a2 = self._s.angle[self._index(i)].tolist()
+        return (
+            _wrap_int32(math.floor(a0 * per_rad)),
+            _wrap_int32(math.floor(a1 * per_rad)),
+            _wrap_int32(math.floor(a2 * per_rad)),
+        )
+
+    def xy(self, i: int) -> tuple[float, float]:
+        """``(x, y)`` of robot ``i`` in the world frame."""
+        with self._lock:
+            x, y, _ = self._s.pose[self._index(i)].tolist()
+        return (x, y)
+
     def anchor_ranges(self, i: int) -> FloatArray:
         """True distances (m) from robot ``i``'s tag to each configured anchor."""
         anchors = np.asarray(self.config.anchors, dtype=np.float64).reshape(-1, 3)
@@ -434,13 +456,16 @@ class World:
         The command is limited as described in the module docstring; read back what
         the motors aim for with :meth:`wheel_setpoints`.
         """
-        cmd = np.array([w0, w1, w2], dtype=np.float64)
-        if not np.all(np.isfinite(cmd)):
-            raise ValueError(f"wheel setpoints of robot {i} must be finite, got {tuple(cmd)}")
+        w0, w1, w2 = float(w0), float(w1), float(w2)
+        if not (math.isfinite(w0) and math.isfinite(w1) and math.isfinite(w2)):
+            raise ValueError(f"wheel setpoints of robot {i} must be finite, got {(w0, w1, w2)}")
         with self._lock:
             k = self._index(i)
-            self._s.target[k] = self._limit(cmd, self._s.gain[k])
-            self._s.braking[k] = False
+            s = self._s
+            s.target[k] = self._limit(w0, w1, w2, s.gain[k])
+            if s.braking[k]:
+                s.braking[k] = False
+                self._n_braking -= 1
 
     def set_body_velocity(self, i: int, vx: float, vy: float, omega: float) -> None:
         """Command a body-frame twist through the inverse kinematics; a test convenience."""
@@ -456,13 +481,16 @@ class World:
         with self._lock:
             k = self._index(i)
             self._s.target[k] = 0.0
-            self._s.braking[k] = True
+            if not self._s.braking[k]:
+                self._s.braking[k] = True
+                self._n_braking += 1
 
     def stop_all(self) -> None:
         """E-stop every robot."""
         with self._lock:
             self._s.target[:] = 0.0
             self._s.braking[:] = True
+            self._n_braking = self.n_robots
 
     def step(self, dt: float) -> None:
         """Advance every robot by ``dt`` seconds, in equal substeps of <= ``substep_s``."""
@@ -490,6 +518,8 @@ class World:
     # ---- internals (callers hold the lock)
 
     def _index(self, i: int) -> int:
+        if type(i) is int and 0 <= i < self._n:
+            return i
         # Negative indices would silently address another robot through numpy.
         if isinstance(i, bool) or not isinstance(i, int | np.integer):
             raise IndexError(f"robot index must be an int, got {i!r}")
@@ -497,57 +527,95 @@ class World:
             raise IndexError(f"robot index {i} out of range for {self.n_robots} robots")
         return int(i)
 
-    def _limit(self, cmd: FloatArray, gain: FloatArray) -> FloatArray:
+    def _limit(self, w0: float, w1: float, w2: float, gain: FloatArray) -> FloatArray:
+        # The matrix products stay numpy's (3x3 @ 3, as ever: BLAS may round them
+        # otherwise than a plain sum); the rest is on Python floats, the same values.
         cfg = self.config
         r = cfg.wheel_radius_m
-        vx, vy, om = self._J_inv @ (cmd * r)
+        vx, vy, om = (self._J_inv @ np.array([w0 * r, w1 * r, w2 * r])).tolist()
         speed = math.hypot(vx, vy)
         if speed > cfg.max_linear_speed_mps:
             # Scale rather than clip per axis, so the direction of travel is kept.
             vx, vy = vx * cfg.max_linear_speed_mps / speed, vy * cfg.max_linear_speed_mps / speed
         om = min(max(om, -cfg.max_angular_speed_rad_s), cfg.max_angular_speed_rad_s)
-        w: FloatArray = (self._J @ np.array([vx, vy, om])) / r * gain
-        peak = float(np.max(np.abs(w)))
-        w_max = cfg.wheel_speed_limit_rad_s
+        w: FloatArray = self._J @ np.array([vx, vy, om])
+        w /= r
+        w *= gain
+        a, b, c = w.tolist()
+        peak = max(abs(a), abs(b), abs(c))
+        w_max = self._w_max
         if peak > w_max:
             w *= w_max / peak
         return w
 
     def _substep(self, h: float, decay: float, mean_gap: float) -> None:
+        # The same arithmetic, operation for operation, as the plain form in the module
+        # docstring (so a seeded run gives the same bits), in fewer numpy calls: at 1 kHz
+        # the calls' own overhead, not the few dozen numbers, is what a step costs.
         s = self._s
         cfg = self.config
-        gap = s.wheel - s.target
-        lagged = s.target + gap * decay
-        lagged[s.braking] = 0.0
-        change = lagged - s.wheel
-        peak = np.max(np.abs(change), axis=1)
-        allowed = cfg.max_wheel_accel_rad_s2 * h
-        scale = np.minimum(1.0, allowed / np.maximum(peak, 1e-300))
-        new_wheel = s.wheel + change * scale[:, None]
+        wheel, target = s.wheel, s.target
+        gap = wheel - target
+        lagged = gap * decay
+        lagged += target
+        if self._n_braking:
+            lagged[s.braking] = 0.0
+        change = lagged
+        change -= wheel
+        scale = np.abs(change).max(axis=1)
+        np.maximum(scale, 1e-300, out=scale)
+        np.divide(cfg.max_wheel_accel_rad_s2 * h, scale, out=scale)
+        np.minimum(scale, 1.0, out=scale)
+        ramped = scale < 1.0
+        change *= scale[:, None]
+        new_wheel = change
+        new_wheel += wheel
         # Free wheels follow the exponential exactly, so integrate it exactly; rate-limited
         # or braking wheels ramp linearly, for which the trapezoid is exact.
-        ramped = (scale < 1.0) | s.braking
-        mean_wheel = np.where(
-            ramped[:, None], 0.5 * (s.wheel + new_wheel), s.target + gap * mean_gap
-        )
+        if self._n_braking:
+            ramped |= s.braking
+        if ramped.any():
+            mean_wheel = np.where(
+                ramped[:, None], 0.5 * (wheel + new_wheel), target + gap * mean_gap
+            )
+        else:
+            mean_wheel = gap
+            mean_wheel *= mean_gap
+            mean_wheel += target
         s.wheel = new_wheel
         s.angle += mean_wheel * h
 
-        twist = (mean_wheel * cfg.wheel_radius_m) @ self._J_inv.T
+        mean_wheel *= cfg.wheel_radius_m
+        twist = mean_wheel @ self._J_inv.T
         vx, vy, om = twist[:, 0], twist[:, 1], twist[:, 2]
         dth = om * h
         # Exact displacement under a constant twist, written with sin(x)/x so that
-        # omega -> 0 needs no special case.
-        along = h * np.sinc(dth / np.pi)
-        across = h * np.sin(0.5 * dth) * np.sinc(0.5 * dth / np.pi)
-        dxb = along * vx - across * vy
-        dyb = across * vx + along * vy
-        th = s.pose[:, 2]
+        # omega -> 0 needs no special case (np.sinc's own steps, inlined).
+        along = _sinc(dth / np.pi)
+        along *= h
+        half = 0.5 * dth
+        across = np.sin(half)
+        across *= h
+        across *= _sinc(half / np.pi)
+        dxb = along * vx
+        dxb -= across * vy
+        dyb = across * vx
+        dyb += along * vy
+        pose = s.pose
+        th = pose[:, 2]
         c, sn = np.cos(th), np.sin(th)
-        s.pose[:, 0] += c * dxb - sn * dyb
-        s.pose[:, 1] += sn * dxb + c * dyb
-        s.pose[:, 2] = _wrap_angle(th + dth)
-        np.clip(s.pose[:, :2], self._lo, self._hi, out=s.pose[:, :2])
+        dx = c * dxb
+        dx -= sn * dyb
+        pose[:, 0] += dx
+        sn *= dxb
+        c *= dyb
+        sn += c
+        pose[:, 1] += sn
+        th += dth
+        pose[:, 2] = _wrap_angle(th)
+        xy = pose[:, :2]
+        np.maximum(xy, self._lo, out=xy)
+        np.minimum(xy, self._hi, out=xy)
 
     def _world_velocity(self) -> FloatArray:
         s = self._s
@@ -585,9 +653,25 @@ class World:
         )
 
 
+_SINC_EPS = float(np.finfo(np.float64).eps)
+
+
+def _sinc(x: FloatArray) -> FloatArray:
+    """``np.sinc(x)``, the same operations without its argument handling."""
+    x = np.pi * x
+    y = np.where(x, x, _SINC_EPS)
+    out: FloatArray = np.sin(y)
+    out /= y
+    return out
+
+
 def _wrap_angle(a: FloatArray) -> FloatArray:
     out: FloatArray = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
     return out
+
+
+def _wrap_int32(count: int) -> int:
+    return (count + _INT32_HALF) % _INT32_SPAN - _INT32_HALF
 
 
 def _ticks(angle: FloatArray, ticks_per_rev: int) -> npt.NDArray[np.int32]:

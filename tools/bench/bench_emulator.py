@@ -1,7 +1,7 @@
 """Benchmark: what ``fleet emulate`` costs per robot, and whether it keeps time, alone.
 
     python tools/bench/bench_emulator.py [--robots 8,16,32] [--rate 50] [--duration 15]
-        [--serving loop,grid,threads] [--json OUT]
+        [--serving loop,grid,threads] [--code DIR,.] [--repeat K] [--json OUT]
     python tools/bench/bench_emulator.py --quick        # smoke run, < 60 s
 
 One ``fleet emulate`` process serves N robots (a motor board and a UWB tag each); this
@@ -26,6 +26,13 @@ Columns per row (N robots, serving mode):
 ``loop`` (one thread serves every pty and steps the world, the default of
 ``fleet emulate``), ``grid`` (that thread serving the ptys only at the world's steps) and
 ``threads`` (a thread per device and one for the world).
+
+``--code DIR[,DIR...]`` runs each row once per code tree, side by side (interleaved, so
+the machine's load falls on both alike): the emulator imports ``sim_hw`` and
+``firmware_iface`` from DIR (a copy of those two packages from another version, e.g.
+before a change), ``fleet`` from this checkout; ``.`` is this checkout. The rows say
+which. On a shared machine judge the ``emu cores`` (CPU time) of rows run side by side,
+not the lateness columns (wall clock).
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ import select
 import sys
 import time
 import tty
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -189,8 +196,43 @@ def drive(
     }
 
 
+@contextlib.contextmanager
+def code_from(code: str) -> Iterator[None]:
+    """Children started inside import ``sim_hw`` and ``firmware_iface`` from ``code``
+    ("." : this checkout). PYTHONSAFEPATH keeps the child's working directory (the
+    repository) off the front of its path, so PYTHONPATH comes first."""
+    if code == ".":
+        yield
+        return
+    saved = {k: os.environ.get(k) for k in ("PYTHONPATH", "PYTHONSAFEPATH")}
+    os.environ["PYTHONSAFEPATH"] = "1"
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        [str(Path(code).resolve())] + ([saved["PYTHONPATH"]] if saved["PYTHONPATH"] else [])
+    )
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def check_code(code: str) -> None:
+    """Refuse a ``--code`` directory without both packages, before any row runs."""
+    if code == ".":
+        return
+    for package in ("sim_hw", "firmware_iface"):
+        if not (Path(code) / package / "__init__.py").is_file():
+            raise SystemExit(
+                f"bench_emulator: --code {code}: no {package}/ package there; give a "
+                "directory holding copies of sim_hw/ and firmware_iface/"
+            )
+
+
 def run_row(
-    n: int, rate_hz: float, serving: str, settle_s: float, window_s: float
+    n: int, rate_hz: float, serving: str, settle_s: float, window_s: float, code: str = "."
 ) -> dict[str, Any]:
     workdir = c.make_workdir(f"emubench-{n}-")
     group = c.ProcGroup(workdir)
@@ -198,9 +240,10 @@ def run_row(
     config.write_text(c.fleet_toml("emubench", n, rate_hz))
     ok = False
     try:
-        devices = c.start_emulator(
-            group, config, settle_s + window_s + 60.0, extra=("--serving", serving)
-        )
+        with code_from(code):
+            devices = c.start_emulator(
+                group, config, settle_s + window_s + 60.0, extra=("--serving", serving)
+            )
         emulator = group.procs[0]
         marks: list[c.CpuMark] = []
         result = drive(
@@ -219,6 +262,7 @@ def run_row(
         "robots": n,
         "rate_hz": rate_hz,
         "serving": serving,
+        "code": code,
         "emulator_cores": cores,
         "machine_cores": cpu["machine_cores"],
         "us_per_robot_tick": cores / (n * rate_hz) * 1e6,
@@ -232,7 +276,7 @@ def render(rows: list[dict[str, Any]]) -> None:
     head = (
         f"{'robots':>6} {'Hz':>4} {'serving':>8} {'emu cores':>9} {'us/robot/tick':>13} "
         f"{'machine':>7} {'late p50':>8} {'p99':>6} {'max':>6} {'missing':>11} "
-        f"{'uwb p99':>7} {'behind':>12}"
+        f"{'uwb p99':>7} {'behind':>12}  code"
     )
     print(head)
     for r in rows:
@@ -242,11 +286,12 @@ def render(rows: list[dict[str, Any]]) -> None:
             f"{r['us_per_robot_tick']:>13.0f} {r['machine_cores']:>7.2f} "
             f"{c.fmt(late['p50']):>8} {c.fmt(late['p99']):>6} {c.fmt(late['max'], 1):>6} "
             f"{r['reports_missing']:>5}/{r['reports_expected']:<5} {c.fmt(uwb['p99']):>7} "
-            f"{b['times']:>3}x {b['dropped_s']:>5.1f} s"
+            f"{b['times']:>3}x {b['dropped_s']:>5.1f} s  {r.get('code', '.')}"
         )
     by_n: dict[int, dict[str, float]] = {}
     for r in rows:
-        by_n.setdefault(r["robots"], {})[r["serving"]] = r["emulator_cores"]
+        if r.get("code", ".") == ".":
+            by_n.setdefault(r["robots"], {})[r["serving"]] = r["emulator_cores"]
     for n, per in by_n.items():
         if "loop" in per and "threads" in per and per["loop"] > 0:
             print(f"{n} robots: threads / loop CPU = {per['threads'] / per['loop']:.2f}")
@@ -268,6 +313,15 @@ def main(argv: list[str] | None = None) -> int:
         "--serving", default="loop,threads",
         help="comma list of serving modes: loop, grid, threads",
     )
+    ap.add_argument(
+        "--code", default=".",
+        help="comma list of code trees to run the emulator from, side by side: each a "
+        "directory holding sim_hw/ and firmware_iface/ (e.g. copies from before a "
+        "change); '.' is this checkout (the default)",
+    )
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="run the whole set of rows this many times"
+    )
     ap.add_argument("--quick", action="store_true", help="8 and 16 robots, 5 s windows")
     ap.add_argument("--json", type=Path, help="write the rows here too")
     args = ap.parse_args(argv)
@@ -278,12 +332,17 @@ def main(argv: list[str] | None = None) -> int:
     for m in modes:
         if m not in SERVING_MODES:
             ap.error(f"--serving {m!r}: choose from {', '.join(SERVING_MODES)}")
+    codes = [x.strip() for x in args.code.split(",") if x.strip()]
+    for code in codes:
+        check_code(code)
     rows: list[dict[str, Any]] = []
     try:
-        for n in robots:
-            for mode in modes:
-                c.log(f"{n} robots, {mode}: {args.settle + window:g} s")
-                rows.append(run_row(n, args.rate, mode, args.settle, window))
+        for _ in range(max(1, args.repeat)):
+            for n in robots:
+                for mode in modes:
+                    for code in codes:
+                        c.log(f"{n} robots, {mode}, code {code}: {args.settle + window:g} s")
+                        rows.append(run_row(n, args.rate, mode, args.settle, window, code))
     except KeyboardInterrupt:
         c.log("interrupted: the rows so far")
     render(rows)
