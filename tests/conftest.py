@@ -23,8 +23,8 @@ TESTS = Path(__file__).resolve().parent
 # Tests that start fleets, sessions, ptys or threads with deadlines all go to one worker,
 # one after another, as they ran before; these modules compute only (numbers, files,
 # parsers, short CLI runs without timing) and go to the other, which lowers its own CPU
-# priority to the least (nice 19) before its first test, so it takes only the cycles the
-# fleet tests leave idle and never competes with their real-time loops.
+# priority (nice 10: a tenth of a normal process's share when both want the CPU) before
+# its first test, so it takes mostly the cycles the fleet tests leave idle.
 COMPUTE_ONLY = frozenset({
     "analysis/test_asbuilt_cap.py", "analysis/test_damping.py",
     "analysis/test_formation.py", "analysis/test_gain_design.py",
@@ -46,7 +46,7 @@ COMPUTE_ONLY = frozenset({
     "security/test_security_cli.py", "security/test_zenoh_config.py",
     "test_layers.py",
 })
-_NICE = 19
+_NICE = 10
 
 
 def _compute_only(item: pytest.Item) -> bool:
@@ -57,9 +57,17 @@ def _compute_only(item: pytest.Item) -> bool:
     return rel in COMPUTE_ONLY
 
 
+# The computations' hang guard: their worker yields the CPU to the fleet tests, so a
+# test of 20 s of CPU can take minutes of wall time while a demo runs beside it.
+COMPUTE_TIMEOUT_S = 900
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        item.add_marker(pytest.mark.xdist_group("compute" if _compute_only(item) else "fleet"))
+        compute = _compute_only(item)
+        item.add_marker(pytest.mark.xdist_group("compute" if compute else "fleet"))
+        if compute and item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(COMPUTE_TIMEOUT_S))
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
@@ -75,7 +83,7 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
         try:
             os.setpriority(os.PRIO_PROCESS, 0, 0)
         except PermissionError:
-            pytest.fail("this worker runs at nice 19 and cannot go back for a fleet test: "
+            pytest.fail("this worker runs at nice 10 and cannot go back for a fleet test: "
                         "run the suite with -n 2 --dist loadgroup, or in one process with -n 0")
 
 

@@ -573,8 +573,8 @@ class SafetySection(BaseModel):
     (which would leave the whole formation drifting).
     ``arming``: what an agent does with the stability verdict on the delays the fleet
     measures while it runs (:mod:`fleet.runtime.arming`): ``"strict"`` does not start, and
-    holds, while the measured delays are outside the margin; ``"warn"`` only logs;
-    ``"off"`` (the default) computes nothing.
+    holds, while the fleet's delays are outside the margin or no fresh verdict is heard (the
+    default); ``"warn"`` only logs; ``"off"`` computes nothing.
     """
 
     model_config = _MODEL_CONFIG
@@ -588,9 +588,9 @@ class SafetySection(BaseModel):
     fence_margin: NonNegative = 0.25
     room: tuple[Point2, Point2] | None = None
     start_together: Annotated[bool, Strict()] = True
-    # off by default: each agent computes the whole fleet's verdict, ~0.06 s of CPU per
-    # verdict for 4 robots, 0.25 s for 8, 0.9 s for 16 (it grows as n^3)
-    arming: Literal["strict", "warn", "off"] = "off"
+    # strict by default: one agent computes the fleet's verdict and sends it to the others
+    # (fleet.runtime.arming), so a fleet outside its margin is held, not left oscillating
+    arming: Literal["strict", "warn", "off"] = "strict"
 
     @field_validator("room")
     @classmethod

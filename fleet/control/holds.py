@@ -14,8 +14,11 @@ The agent checks, each tick and in this order (the first that holds wins):
    stopped or crashed), whose State is older than ``neighbour_stale_s``
    (``neighbour_stale``) or too far in our future (``clock_sync`` again: an offset that
    cannot be right yet);
-3. the delay margin under ``[safety] arming = "strict"`` (``margin:...``,
-   :mod:`fleet.runtime.arming`);
+3. the delay margin under ``[safety] arming = "strict"`` (the default; ``margin:...``,
+   :mod:`fleet.runtime.arming`): no verdict yet (``margin:no verdict yet``, ``... from
+   r1``), none fresh (``margin:stale r1 4.2 s``: the elected agent's last verdict is
+   that old), a link not measured (``margin:unmeasured r1->r2``) or the margin lost
+   (``margin:lost r1->r2 delay 231 ms (configured), ...``);
 4. until the robot has first moved, ``start_together``: some robot of the fleet has
    not reported itself ready (``waiting_for_fleet``), or the start the fleet agreed on
    has not come (``starting``).
@@ -153,7 +156,13 @@ def describe(reason: str, safety: SafetySection | None = None) -> str:
         return f"neighbour {detail or '?'} stale: no State {last('neighbour_stale_s')}"
     if key == MARGIN:
         if detail.startswith("no verdict"):
-            return "waiting for the delay-margin verdict (arming = strict)"
+            who = detail.removeprefix("no verdict yet").removeprefix(" from").strip()
+            return ("waiting for the delay-margin verdict"
+                    + (f" ({who} computes it)" if who else "") + " (arming = strict)")
+        if detail.startswith("stale"):
+            who, _, age = detail.removeprefix("stale").strip().partition(" ")
+            return (f"no fresh delay-margin verdict (arming = strict): the last from {who or '?'}"
+                    f" is {age or '?'} old (its agent stopped, or the link to it is down)")
         if detail.startswith("unmeasured"):
             link = detail.removeprefix("unmeasured").strip()
             return f"held by the delay margin (arming = strict): link {link} not measured yet"

@@ -13,6 +13,9 @@ the layout; this module only wires it to Zenoh::
     <prefix>/<id>/survey    the agent's link survey (fleet.net.survey declares it)
     <prefix>/<id>/alive     a liveliness token, held while the Bus is open
                             (Bus.alive_peers asks, Bus.subscribe_alive watches)
+    <prefix>/<id>/verdict   the fleet's delay-margin verdict, from the agent elected
+                            to compute it (fleet.net.verdict; Bus.publish_verdict,
+                            Bus.subscribe_verdicts)
 
 :func:`zenoh_config` builds the ``zenoh.Config`` from the ``[zenoh]`` section of
 ``fleet.toml``, an optional Zenoh config file (``-c``) and command-line flags
@@ -52,6 +55,7 @@ from fleet.net.messages import (
     State,
     WireError,
     alive_key,
+    all_verdicts_key,
     decode_ping_query,
     decode_ping_reply,
     decode_state,
@@ -65,7 +69,9 @@ from fleet.net.messages import (
     robot_of_key,
     state_key,
     state_of_sender,
+    verdict_key,
 )
+from fleet.net.verdict import FleetVerdict, decode_verdict, encode_verdict
 from fleet.security.zenoh_auth import apply_security
 
 __all__ = [
@@ -86,6 +92,9 @@ NOT_A_STATE_KEY = "not_a_state_key"
 """Drop counter: a sample on a key that is not ``<prefix>/<id>/state``."""
 BAD_DIAG = "bad_diag"
 """Drop counter: a diag sample that is not a msgpack map with an ``id``."""
+BAD_VERDICT = "bad_verdict"
+"""Drop counter: a verdict sample that breaks its contract, or whose ``id`` is not the
+robot of its key."""
 CALLBACK_ERROR = "callback_error"
 """Drop counter: the user's callback raised (logged, not propagated to Zenoh)."""
 
@@ -103,6 +112,7 @@ class PingTimes(NamedTuple):
 StateCallback = Callable[[State], object]
 DiagCallback = Callable[[str, dict[str, Any]], object]
 AliveCallback = Callable[[str, bool], object]
+VerdictCallback = Callable[[FleetVerdict], object]
 
 
 def _direct(fn: Callable[[Any], object]) -> Any:
@@ -257,6 +267,7 @@ class Bus:
         self._publisher: zenoh.Publisher | None = None
         self._diag_publisher: zenoh.Publisher | None = None
         self._pose_publisher: zenoh.Publisher | None = None
+        self._verdict_publisher: zenoh.Publisher | None = None
         self._declared: list[Any] = []  # subscribers, queryables, tokens, for close()
         self._lock = threading.Lock()
         self._drops: dict[str, int] = {}
@@ -281,6 +292,9 @@ class Bus:
             self._publisher = session.declare_publisher(self._state_key)
             self._diag_publisher = session.declare_publisher(diag_key(self.prefix, self.robot_id))
             self._pose_publisher = session.declare_publisher(pose_key(self.prefix, self.robot_id))
+            self._verdict_publisher = session.declare_publisher(
+                verdict_key(self.prefix, self.robot_id)
+            )
             self._declared.append(
                 session.declare_queryable(
                     ping_key(self.prefix, self.robot_id), _direct(self._on_ping)
@@ -302,8 +316,9 @@ class Bus:
         publisher, self._publisher = self._publisher, None
         diag, self._diag_publisher = self._diag_publisher, None
         pose, self._pose_publisher = self._pose_publisher, None
+        verdict, self._verdict_publisher = self._verdict_publisher, None
         declared, self._declared = self._declared, []
-        for entity in [*reversed(declared), publisher, diag, pose]:
+        for entity in [*reversed(declared), publisher, diag, pose, verdict]:
             if entity is not None:
                 try:
                     entity.undeclare()
@@ -526,6 +541,45 @@ class Bus:
                 self._count(self._drops, CALLBACK_ERROR)
 
         self._declared.append(session.declare_subscriber(f"{self.prefix}/*/diag", on_sample))
+
+    def publish_verdict(self, verdict: FleetVerdict) -> None:
+        """Publish the fleet's verdict as this robot (the elected one); another robot's
+        id raises ``ValueError``."""
+        if self._verdict_publisher is None:
+            raise RuntimeError("bus not open")
+        if verdict.id != self.robot_id:
+            raise ValueError(f"verdict of {verdict.id!r} published by robot {self.robot_id!r}")
+        self._verdict_publisher.put(encode_verdict(verdict))
+
+    def subscribe_verdicts(self, callback: VerdictCallback) -> None:
+        """Call ``callback(verdict)`` for every valid verdict on ``<prefix>/*/verdict``
+        from another robot whose ``id`` is the robot of its key (the rest are dropped
+        and counted as ``bad_verdict``)."""
+        session = self._open_session()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            found = robot_of_key(self.prefix, str(sample.key_expr))
+            if found is None or found[1] != "verdict" or sample.kind != zenoh.SampleKind.PUT:
+                return
+            if found[0] == self.robot_id:
+                return  # our own: the agent has it already
+            try:
+                verdict = decode_verdict(sample.payload.to_bytes())
+            except WireError:
+                self._count(self._drops, BAD_VERDICT)
+                return
+            if verdict.id != found[0]:
+                self._count(self._drops, BAD_VERDICT)
+                return
+            try:
+                callback(verdict)
+            except Exception:
+                log.exception("verdict callback failed")
+                self._count(self._drops, CALLBACK_ERROR)
+
+        self._declared.append(
+            session.declare_subscriber(all_verdicts_key(self.prefix), _direct(on_sample))
+        )
 
     def drops(self) -> dict[str, int]:
         """A copy of the State drop counters: reason -> count (absent = 0)."""

@@ -9,7 +9,8 @@ The agent publishes one diag message a second (a msgpack map, like the State)::
      "neighbours": {"r2": {"age_ms": .., "age_max_ms": .., "tau_ms": .., "latency_ms": ..,
                            "offset_ms": .., "rtt_ms": .., "states": n}},
      "processing_ms": {"p50", "p99", "max", "n"},
-     "margin": {"arming", "stable", "delay_scale_margin", "reason", "verdicts"},
+     "margin": {"arming", "stable", "delay_scale_margin", "reason", "verdicts", "elected",
+                "computed_by", "basis", "verdict_age_s"},
      "drops": {"<reason>": n, ...},
      "safety": {"driving": bool, "reason": str, "why": str, "for_s": s, "drove": bool,
                 "drove_after_s": s, "held_s": {"<reason>": s, ...}, "stops": n,
@@ -24,8 +25,10 @@ how old neighbour j's State was when the controller used it, averaged over the l
 second: the effective delay tau_ij the loop actually saw (transport + waiting for the
 next step), the quantity the stability verdict is about; ``latency_ms`` is
 publish-to-receipt on the receiver's clock after the clock offset is applied; ``tau_ms``
-is ``age_max_ms`` plus the step time's p99, the link's effective delay for the online
-verdict (``margin``: :mod:`fleet.runtime.arming`). ``processing_ms`` is the step time, sensing
+is ``age_max_ms`` plus the step time's p99, the link's effective delay (``fleet ping``'s
+tau). ``margin`` is the verdict this agent goes by (:mod:`fleet.runtime.arming`: the one
+the elected agent computes on every link's ``age_ms`` and sends on
+``<prefix>/<id>/verdict``). ``processing_ms`` is the step time, sensing
 to wheel command, over the last 10 s.
 
 ``safety``: ``reason`` is why the robot holds now (a code of :mod:`fleet.control.holds`,

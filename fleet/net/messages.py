@@ -36,7 +36,8 @@ disagree by seconds (the reason DESIGN.md says not to rely on Zenoh's clock), so
 
 Key expressions (docs/reference.md, "Key expressions"): :func:`state_key`,
 :func:`ping_key`, :func:`survey_key`, :func:`diag_key`, :func:`alive_key`,
-:func:`all_states_key` and :func:`robot_of_key`.
+:func:`verdict_key`, :func:`all_states_key`, :func:`all_verdicts_key` and
+:func:`robot_of_key`. The verdict's message is :mod:`fleet.net.verdict`.
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ __all__ = [
     "WireError",
     "alive_key",
     "all_states_key",
+    "all_verdicts_key",
     "decode_ping_query",
     "decode_ping_reply",
     "decode_state",
@@ -86,6 +88,7 @@ __all__ = [
     "state_key",
     "state_of_sender",
     "survey_key",
+    "verdict_key",
 ]
 
 MAX_MESSAGE_BYTES: Final = 4096
@@ -96,7 +99,7 @@ and nesting depth inside, so a hostile payload cannot make the decoder allocate.
 _INT64_MAX: Final = 2**63 - 1  # int64 ns reach the year 2262; seq never wraps in practice
 _ID_PATTERN: Final = r"^[a-z0-9_-]{1,32}$"
 _ID_RE: Final = re.compile(r"[a-z0-9_-]{1,32}")
-_KEY_SUFFIXES: Final = ("state", "pose", "ping", "survey", "diag", "alive")
+_KEY_SUFFIXES: Final = ("state", "pose", "ping", "survey", "diag", "alive", "verdict")
 
 
 class Reason(enum.StrEnum):
@@ -561,6 +564,17 @@ def diag_key(prefix: str, robot_id: str) -> str:
 def alive_key(prefix: str, robot_id: str) -> str:
     """``<prefix>/<id>/alive``: the robot's liveliness token."""
     return _robot_key(prefix, robot_id, "alive")
+
+
+def verdict_key(prefix: str, robot_id: str) -> str:
+    """``<prefix>/<id>/verdict``: the fleet's delay-margin verdict, sent by the agent the
+    fleet elected to compute it (:mod:`fleet.net.verdict`)."""
+    return _robot_key(prefix, robot_id, "verdict")
+
+
+def all_verdicts_key(prefix: str) -> str:
+    """``<prefix>/*/verdict``: every agent reads the verdict of whichever robot sends it."""
+    return f"{prefix}/*/verdict"
 
 
 def all_states_key(prefix: str) -> str:

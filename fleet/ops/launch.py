@@ -52,7 +52,8 @@ symmetric; a proxy that delayed one direction only would put half the link's del
 the offset estimate and make the controller's matched self-delay wrong by as much.
 
 Clean shutdown (:meth:`LocalFleet.stop`, also on any failure during start): the agents
-get SIGINT (they e-stop their boards and close), then the emulator (it removes its
+get SIGTERM, handled as Ctrl-C (they e-stop their boards and close; one still importing
+ends silently), then the emulator (it removes its
 ptys), then netem and the recorder (which so hears the agents to their end), each
 waited for and killed if it does not go. Every child also gets
 SIGTERM from the kernel if this process dies first (``PR_SET_PDEATHSIG``), so not even
@@ -627,8 +628,12 @@ class LocalFleet:
         for group in (agents, emulate, rest):
             for c in group:
                 if c.proc.poll() is None:
+                    # SIGTERM, which every child handles as it does Ctrl-C (e-stop,
+                    # files finished, exit 0): a child still importing, before its
+                    # handler is installed, then ends silently, where SIGINT would leave
+                    # a KeyboardInterrupt traceback in its log.
                     with contextlib.suppress(ProcessLookupError):
-                        c.proc.send_signal(signal.SIGINT)
+                        c.proc.send_signal(signal.SIGTERM)
             deadline = time.monotonic() + STOP_TIMEOUT_S
             for c in group:
                 try:

@@ -195,7 +195,7 @@ class Agent:
         self.stats = AgentStats()
         self.timing = TimingRecords(self.view.in_links, cfg.fleet.rate_hz)
         self.peers = Peers(robot_id, self.view.in_links, self.fleet_clock, self.timing, self.stats)
-        self.margin = MarginWatch(cfg, cfg.safety.arming)
+        self.margin = MarginWatch(cfg, cfg.safety.arming, robot_id, self.peers.is_alive)
         self.bus: Bus | None = None  # open while running
 
     def neighbour_states(self) -> int:
@@ -278,8 +278,11 @@ class Agent:
                 ages=self.timing.last_ages,
             ).start()
             if self.margin.mode != "off":
+                # every agent keeps the fleet's ages (to take over the verdict at once);
+                # only the elected one computes it (fleet.runtime.arming)
                 bus.subscribe_diag(self.margin.on_diag)
-                self.margin.start()
+                bus.subscribe_verdicts(self.margin.on_verdict)
+                self.margin.start(bus.publish_verdict)
             loop = ControlLoop(self._loop_parts(motor, info, poller, bus, polls))
             gc_pauses.watch()
             if self.freeze_gc:
@@ -357,16 +360,6 @@ class Agent:
 
     # -- diagnostics -----------------------------------------------------------------------
 
-    def _margin_diag(self) -> dict[str, Any]:
-        v = self.margin.verdict()
-        return {
-            "arming": self.margin.mode,
-            "stable": None if v is None else v.stable,
-            "delay_scale_margin": None if v is None else v.delay_scale_margin,
-            "reason": "" if v is None else v.explain(self.robot_id),
-            "verdicts": self.margin.computed,
-        }
-
     def diag(self, now: float, seq: int, extra: dict[str, Any]) -> dict[str, Any]:
         """The diag map of DESIGN.md / :mod:`fleet.net.diag` (called by the loop)."""
         periods = self.timing.periods()
@@ -388,7 +381,7 @@ class Agent:
             },
             "neighbours": neighbours,
             "processing_ms": processing,
-            "margin": self._margin_diag(),
+            "margin": self.margin.diag(),
             "drops": self.drops(),
             "liveliness_lost": dict(self.peers.liveliness_lost),
             "safety": {

@@ -297,10 +297,7 @@ class ControlLoop:
         margin = self.parts.margin
         if margin.mode != "strict":
             return ""
-        v = margin.verdict()
-        if v is None:
-            return "margin:no verdict yet"
-        return v.explain(self.robot_id)
+        return margin.reason()  # no fresh verdict, or not stable: fleet.runtime.arming
 
     def step(self) -> None:
         started = time.monotonic()

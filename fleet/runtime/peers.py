@@ -99,6 +99,10 @@ class Peers:
         """Whether ``robot_id``'s token was seen and has gone since."""
         return self._alive.get(robot_id) is False
 
+    def is_alive(self, robot_id: str) -> bool:
+        """Whether ``robot_id``'s token is present now (the arming election's input)."""
+        return self._alive.get(robot_id) is True
+
     # -- other robots' States --------------------------------------------------------------
 
     def on_pose(self, state: State) -> None:

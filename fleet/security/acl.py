@@ -15,8 +15,8 @@ robot ``rN``
     ``<prefix>/rN/ping`` and ``/survey`` and reply on them; query the ping and
     survey of its in-neighbours (the robots whose States it uses:
     ``cfg.directed_links()`` with ``target == rN``) and of nobody else; subscribe to
-    the fleet's states, poses and diags, and to its liveliness.
-    egress: the fleet's states, poses and diags; our subscriptions; the queryables
+    the fleet's states, poses, diags and verdicts, and to its liveliness.
+    egress: the fleet's states, poses, diags and verdicts; our subscriptions; the queryables
     and replies of its in-neighbours; queries to its own queryables; liveliness.
 operator (``[zenoh] operators``: ``fleet ping``, ``fleet monitor``, ``fleet record``)
     ingress: subscribe to anything under ``<prefix>/**`` (record), query any
@@ -76,7 +76,7 @@ EGRESS: Final = "egress"
 _ID_RE: Final = re.compile(r"[a-z0-9_-]{1,32}")
 _CHUNK_RE: Final = re.compile(r"[A-Za-z0-9_-]+")
 _QUERYABLES: Final = ("ping", "survey")
-_FLEET_TOPICS: Final = ("state", "pose", "diag")
+_FLEET_TOPICS: Final = ("state", "pose", "diag", "verdict")
 
 
 def in_neighbours(cfg: FleetConfig, robot_id: str) -> tuple[str, ...]:

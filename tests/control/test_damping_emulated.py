@@ -66,6 +66,11 @@ delay = 0.02
 from = "r3"
 to = "r1"
 delay = 0.02
+
+# the test is about the law, not the arming check (it was written for arming off, the
+# default then)
+[safety]
+arming = "off"
 """
 
 # After the first motion: the transient is over by WINDOW[0] (the damped drift down to

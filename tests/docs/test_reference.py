@@ -268,9 +268,11 @@ def _generic(key: str) -> str:
 def _builders() -> dict[str, str]:
     """messages.py's key builders, each with the expression it builds."""
     per_robot = (messages.state_key, messages.pose_key, messages.ping_key,
-                 messages.survey_key, messages.diag_key, messages.alive_key)
+                 messages.survey_key, messages.diag_key, messages.alive_key,
+                 messages.verdict_key)
     out = {f.__name__: _generic(f(PREFIX, RID)) for f in per_robot}
     out["all_states_key"] = _generic(messages.all_states_key(PREFIX))
+    out["all_verdicts_key"] = _generic(messages.all_verdicts_key(PREFIX))
     return out
 
 

@@ -201,7 +201,9 @@ def test_demo_agrees_with_fleet_sim(tmp_path: Path) -> None:
     spread of the delays around their mean (each State waits 0-20 ms for the next
     control tick). Measured here: about 1.3 cm.
     """
-    cfg = parse_config(_ring4("model-check", 0.05, "max_speed = 1.0\nmax_accel = 4.0"), "ring4")
+    # arming off: the model starts with the first motion, and the test is about the model
+    cfg = parse_config(_ring4("model-check", 0.05,
+                              'max_speed = 1.0\nmax_accel = 4.0\narming = "off"'), "ring4")
     summary = run_demo(cfg, run_dir=tmp_path / "run", duration_s=12.0, console=_quiet())
     print(f"model RMS {summary['model_rms_m']} m, final error {summary['formation_error_m']} m")
     # What would explain a miss (one CI run: 7.3 cm): a robot held by its safety layer
@@ -244,7 +246,8 @@ def test_delays_above_the_margin_do_not_converge_and_stay_inside(tmp_path: Path)
     # A 1 s stale limit: at 0.40 s a State is 0.42 s old when used, and with the default
     # 0.5 s any hiccup of 80 ms holds a robot (one CI run: the fleet never swung out to
     # the fence in 20 s); the test is about the margin and the fence, not staleness.
-    room = "room = [[1.0, 1.6], [3.0, 3.7]]\nneighbour_stale_s = 1.0"
+    # arming off: strict arming (the default) would hold this fleet still
+    room = 'room = [[1.0, 1.6], [3.0, 3.7]]\nneighbour_stale_s = 1.0\narming = "off"'
     # The paper's law (k3 = 0): the default velocity damping k3 = 1 makes the same fleet
     # swing so much less that in 20 s it no longer reaches the fence this test is about.
     text = _ring4("too-slow", 0.40, room, starts).replace("k2 = 1.4", "k2 = 1.4\nk3 = 0.0")
@@ -288,7 +291,8 @@ def test_delays_above_the_margin_do_not_converge_and_stay_inside(tmp_path: Path)
 def test_agent_with_an_offset_clock_still_converges(tmp_path: Path) -> None:
     """Robot r2's wall clock is 2 s ahead (a robot without NTP). Its neighbours measure
     the offset by ping and the fleet forms up as if nothing were wrong."""
-    cfg = parse_config(_ring4("skewed", 0.05, "max_speed = 1.0\nmax_accel = 4.0"), "ring4")
+    cfg = parse_config(_ring4("skewed", 0.05,
+                              'max_speed = 1.0\nmax_accel = 4.0\narming = "off"'), "ring4")
     summary = run_demo(
         cfg,
         run_dir=tmp_path / "run",

@@ -147,7 +147,8 @@ def test_strict_arming_keeps_a_fleet_with_too_slow_links_still(tmp_path: Path) -
         # the best sample is the link's fixed delay, the median once ran 62 ms over it
         # on a loaded machine - the scheduling of that moment, not the survey's error)
         assert row["lost"] == 0, row
-        assert 400.0 <= row["one_way_stats_ms"]["median"] < 405.0, row
+        assert 400.0 <= row["one_way_stats_ms"]["min"] < 405.0, row
+        assert row["one_way_stats_ms"]["median"] >= 400.0, row
     traj = read_truth(tmp_path / "run" / "truth.jsonl", cfg.robot_ids)
     moved = np.linalg.norm(traj.pos - traj.pos[0], axis=-1).max()
     assert moved < 0.02, moved  # UWB-free ground truth: the robots stayed put
@@ -166,7 +167,8 @@ def test_strict_arming_stops_the_fleet_when_the_margin_is_lost_while_moving(
 ) -> None:
     """A 4-ring at 50 ms (margin x5) starts and moves; then every link is slowed to 400 ms
     through the netem control socket (x1.56 over the exact margin). Within a few seconds
-    (1 s of diag, the 10 s worst-of window rising at once, a verdict at most every 5 s)
+    (1 s of diag, 2 s for the median of a link's last three ages to rise, a verdict at
+    most every 5 s, computed by r1 and sent to the others)
     every robot holds on ``margin:lost`` and stays still to the end. The stale limit is
     1 s here, not 0.5: at 400 ms a State is already 0.42 s old when used, and a hiccup of
     80 ms on the way would hold a robot on ``neighbour_stale`` (checked before the margin)

@@ -60,6 +60,7 @@ both_ways = true
 
 [safety]
 start_together = false  # r3 is emulated but has no agent: r1 and r2 need not wait for it
+arming = "off"  # r3 has no links: the fleet has no spanning tree, strict would hold it
 """
 
 START_TIMEOUT_S = 60.0

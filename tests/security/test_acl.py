@@ -47,7 +47,8 @@ def test_acl_rules_per_role(pki: Pki) -> None:
         f"{PREFIX}/r3/ping", f"{PREFIX}/r3/survey"}
     assert {k for m, k in ingress if m == "liveliness_token"} == {f"{PREFIX}/r3/alive"}
     assert {k for m, k in ingress if m == "declare_subscriber"} == {
-        f"{PREFIX}/*/state", f"{PREFIX}/*/pose", f"{PREFIX}/*/diag"}
+        f"{PREFIX}/*/state", f"{PREFIX}/*/pose", f"{PREFIX}/*/diag",
+        f"{PREFIX}/*/verdict"}
     assert not {m for m, _ in ingress} & {"delete"}
     r2 = _allowed(acl, "robot:r2")
     assert not {k for m, f, k in r2 if m == "query" and f == "ingress"}  # nobody to ask
