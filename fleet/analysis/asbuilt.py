@@ -421,6 +421,15 @@ def _asbuilt_verdict(
                 margin_best = (res.scale, zeta, draw.name)
                 frequency = res.at.frequency if res.at is not None else 0.0
         per_draw.append(draw_margin)
+    return verdict_of(worst_now, per_draw, margin_best, frequency, scale_cap, len(candidates))
+
+
+def verdict_of(worst_now: tuple[LoopRadius, float, str] | None, per_draw: list[float],
+               margin_best: tuple[float, float, str], frequency: float, scale_cap: float,
+               draws: int) -> AsBuiltVerdict:
+    """The verdict of a walk over the timing draws and zetas: the worst radius at the
+    configured delays (``worst_now``: it, its zeta, its draw), each draw's margin, the
+    least margin (with its zeta and draw) and the frequency of the mode lost there."""
     assert worst_now is not None
     r, zeta_w, name_w = worst_now
     finite = [m for m in per_draw if math.isfinite(m)]
@@ -440,20 +449,25 @@ def _asbuilt_verdict(
         margin_spread=(min(per_draw), max(finite) if finite else math.inf),
         margin_frequency=frequency,
         capped=capped,
-        draws=len(candidates),
+        draws=draws,
         states=r.states,
     )
 
+
+def scale_cap_for(ideal_margin: float) -> float:
+    """Where the walk over the delay scale stops, given the ideal model's margin: a
+    quarter past it (the loop as built only adds lag to it); past the cap the margin is a
+    lower bound."""
+    return min(SCALE_CAP, 1.25 * ideal_margin + 0.5) if math.isfinite(ideal_margin) else 20.0
 
 
 def config_verdict(cfg: FleetConfig, topo: Topology | None = None,
                    ideal_margin: float = math.inf) -> AsBuiltVerdict:
     """The as-built verdict of a fleet file: its gains (k3 included), zeta range, self
-    delay and ``[plant]``. Given the ideal model's margin, the walk over the delay scale ends a
-    quarter past it: the loop as built only adds lag to it, and past the cap the margin
-    is a lower bound."""
+    delay and ``[plant]``; the walk stops at :func:`scale_cap_for` the ideal model's
+    margin."""
     topo = topo or Topology.from_config(cfg)
-    cap = min(SCALE_CAP, 1.25 * ideal_margin + 0.5) if math.isfinite(ideal_margin) else 20.0
+    cap = scale_cap_for(ideal_margin)
     return asbuilt_verdict(
         topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
         plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap, k3=cfg.gains.k3,

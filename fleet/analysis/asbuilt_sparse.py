@@ -69,11 +69,13 @@ from fleet.analysis.asbuilt import (
     _quotient,
     _zetas,
     plants_of,
+    scale_cap_for,
     timing_draws,
+    verdict_of,
     with_timing,
 )
 from fleet.analysis.loop_model import LoopPlant, ntp_clock_errors
-from fleet.analysis.stability import SCALE_CAP, one_blas_thread
+from fleet.analysis.stability import one_blas_thread
 from fleet.analysis.tick_model import (
     CharMatrix,
     Law,
@@ -490,33 +492,14 @@ def _asbuilt_verdict(topo: Topology, k1: float, k2: float, zeta_range: tuple[flo
                 margin_best = (res.scale, zeta, draw.name)
                 frequency = res.at.frequency if res.at is not None else 0.0
         per_draw.append(draw_margin)
-    assert worst_now is not None
-    r, zeta_w, name_w = worst_now
-    finite = [m for m in per_draw if math.isfinite(m)]
-    capped = not math.isfinite(margin_best[0])
-    return AsBuiltVerdict(
-        stable=r.stable,
-        radius=r.radius,
-        rightmost_real=r.rightmost_real,
-        frequency=r.frequency,
-        zeta=zeta_w,
-        timing=name_w,
-        delay_scale_margin=scale_cap if capped else margin_best[0],
-        margin_zeta=margin_best[1],
-        margin_timing=margin_best[2],
-        margin_spread=(min(per_draw), max(finite) if finite else math.inf),
-        margin_frequency=frequency,
-        capped=capped,
-        draws=len(candidates),
-        states=r.states,
-    )
+    return verdict_of(worst_now, per_draw, margin_best, frequency, scale_cap, len(candidates))
 
 
 def config_verdict(cfg: FleetConfig, topo: Topology | None = None,
                    ideal_margin: float = math.inf) -> AsBuiltVerdict:
     """:func:`fleet.analysis.asbuilt.config_verdict` on this module's walk."""
     topo = topo or Topology.from_config(cfg)
-    cap = min(SCALE_CAP, 1.25 * ideal_margin + 0.5) if math.isfinite(ideal_margin) else 20.0
+    cap = scale_cap_for(ideal_margin)
     return asbuilt_verdict(
         topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
         plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap, k3=cfg.gains.k3,

@@ -47,8 +47,10 @@ def test_k3_zero_reproduces_the_papers_verdicts() -> None:
     assert ideal["delay_scale_margin"] == pytest.approx(2.221919161959804, rel=1e-9)
     built = r["delays"]
     assert built["delay_scale_margin"] == pytest.approx(1.1471531369928025, rel=1e-9)
-    assert built["spectral_radius"] == pytest.approx(0.9849355244934068, rel=1e-12)
-    assert built["rightmost_real"] == pytest.approx(-0.15179097319574789, rel=1e-9)
+    # the radius 3e-11 and ln(radius) / T 2e-9 apart with OpenBLAS's Haswell kernels
+    # (OPENBLAS_CORETYPE=Haswell, as on CI)
+    assert built["spectral_radius"] == pytest.approx(0.9849355244934068, rel=1e-9)
+    assert built["rightmost_real"] == pytest.approx(-0.15179097319574789, rel=1e-6)
     assert built["margin_spread"] == pytest.approx([1.1471531369928025, 1.2195121951219512])
 
 

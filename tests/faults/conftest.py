@@ -563,11 +563,18 @@ class FaultRun:
         return log_lines(self.fleet.log_dir / f"agent-{robot}.log")
 
 
+def _arming_off(cfg: FleetConfig) -> FleetConfig:
+    return cfg.model_copy(update={"safety": cfg.safety.model_copy(update={"arming": "off"})})
+
+
 @contextlib.contextmanager
 def fault_run(run_dir: Path, cfg: FleetConfig | None = None) -> Iterator[FaultRun]:
     """A started :class:`FaultRun` of the paper's physical experiment (4 robots, links of
     63-82 ms), stopped at the end however the block ends."""
-    run = FaultRun(cfg if cfg is not None else load_config(PHYSICAL), run_dir)
+    base = cfg if cfg is not None else load_config(PHYSICAL)
+    # arming off: these runs are about links, devices and processes; under strict arming
+    # (the default) every cut and restart would add margin holds to the holds they judge
+    run = FaultRun(_arming_off(base), run_dir)
     try:
         run.start()
         yield run

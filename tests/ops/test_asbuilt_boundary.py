@@ -31,7 +31,10 @@ WINDOW_S = 12.0
 def _at_zeta_one() -> FleetConfig:
     cfg = load_config(PHYSICAL)
     fleet = cfg.fleet.model_copy(update={"noise_bound": 1.0, "noise_floor": 1.0})
-    return cfg.model_copy(update={"fleet": fleet})
+    # arming off: above the margin strict arming (the default) would hold the fleet
+    # still, and the test is about what the loop itself does there
+    safety = cfg.safety.model_copy(update={"arming": "off"})
+    return cfg.model_copy(update={"fleet": fleet, "safety": safety})
 
 
 @pytest.fixture(scope="module")

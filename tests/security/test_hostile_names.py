@@ -88,7 +88,8 @@ def test_generated_key_expressions_stay_in_the_prefix_with_only_the_planned_wild
             assert len(chunks) == 2, ke
             who, what = chunks
             assert who == "*" or who in ids, ke
-            assert what in ("**", "state", "pose", "diag", "alive", "ping", "survey"), ke
+            assert what in ("**", "state", "pose", "diag", "alive", "ping", "survey",
+                            "verdict"), ke
             assert what != "**" or who in ids, ke
     assert len({r["id"] for r in acl["rules"]}) == len(acl["rules"])
     assert len({s["id"] for s in acl["subjects"]}) == len(acl["subjects"])
