@@ -307,7 +307,11 @@ def test_agent_with_an_offset_clock_still_converges(tmp_path: Path) -> None:
         want = 2000.0 if src == "r2" else -2000.0 if dst == "r2" else 0.0
         assert offset is not None and abs(offset - want) < 1.0, (src, dst, offset)
     latencies = [lk["latency_ms"] for lk in summary["links"]]
-    assert all(49.5 < lat < 52.0 for lat in latencies), latencies
+    # Each link's median latency is its 50 ms plus the path's own (netem's timer,
+    # two Zenoh hops): a 2 s offset error would show as 2000 ms. The path's share was
+    # measured at 3.07 ms on CI (a quiet machine, the suite's computation worker
+    # beside it at nice 10), over the 2 ms once allowed.
+    assert all(49.5 < lat < 55.0 for lat in latencies), latencies
     _assert_cleaned_up(tmp_path / "run")
 
 
