@@ -315,29 +315,40 @@ def test_agent_with_an_offset_clock_still_converges(tmp_path: Path) -> None:
     _assert_cleaned_up(tmp_path / "run")
 
 
-@pytest.mark.timeout(120)
-def test_ctrl_c_stops_everything_and_keeps_the_summary(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
+def _interrupt_demo(tmp_path: Path, ready: Path, what: str, settle_s: float = 0.0,
+                    unless: Path | None = None) -> bytes:
+    """A default ``fleet demo`` into ``tmp_path/run``, sent SIGINT ``settle_s`` after
+    ``ready`` appears (and while ``unless`` does not yet); it must exit 130. Its stderr."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fleet.cli", "demo", "--out", str(run_dir), "--duration", "300"],
+        [sys.executable, "-m", "fleet.cli", "demo", "--out", str(tmp_path / "run"),
+         "--duration", "300"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         cwd=tmp_path,
     )
     try:
         deadline = time.monotonic() + 60.0
-        while not (run_dir / "endpoints.json").exists():
+        while not ready.exists():
             assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
-            assert time.monotonic() < deadline, "the demo did not come up"
-            time.sleep(0.2)
-        time.sleep(3.0)  # let the robots move
+            assert time.monotonic() < deadline, f"the demo did not {what}"
+            time.sleep(0.05)
+        if unless is not None:
+            assert not unless.exists()
+        time.sleep(settle_s)  # settle_s > 0: let the robots move
         proc.send_signal(signal.SIGINT)
-        _out, err = proc.communicate(timeout=40)
+        _out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 130, err.decode()[-2000:]
+    return err
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_stops_everything_and_keeps_the_summary(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    _interrupt_demo(tmp_path, run_dir / "endpoints.json", "come up", settle_s=3.0)
     summary: dict[str, Any] = json.loads((run_dir / "summary.json").read_text())
     assert summary["interrupted"] is True
     assert summary["converged"] is False  # an interrupted run is not called converged
@@ -354,26 +365,9 @@ def test_ctrl_c_while_the_fleet_starts_still_leaves_a_summary_and_clean_logs(
     """Ctrl-C before the robots drive (the agents are starting): what had started is
     stopped, the summary says the run was interrupted, and no log ends in a traceback."""
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "fleet.cli", "demo", "--out", str(run_dir), "--duration", "300"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        cwd=tmp_path,
-    )
-    try:
-        deadline = time.monotonic() + 60.0
-        while not (run_dir / "logs" / "agent-r1.log").exists():
-            assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
-            assert time.monotonic() < deadline, "the demo did not start its agents"
-            time.sleep(0.05)
-        assert not (run_dir / "endpoints.json").exists()  # not up yet: still starting
-        proc.send_signal(signal.SIGINT)
-        _out, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, err.decode()[-2000:]
+    # not up yet (no endpoints): still starting
+    err = _interrupt_demo(tmp_path, run_dir / "logs" / "agent-r1.log", "start its agents",
+                          unless=run_dir / "endpoints.json")
     summary: dict[str, Any] = json.loads((run_dir / "summary.json").read_text())
     assert summary["interrupted"] is True and summary["converged"] is False
     assert summary["mcap"] is None or Path(summary["mcap"]).exists()
