@@ -83,21 +83,27 @@ _COMMAND_NAMES: Final[dict[int, str]] = {
 # pyserial's per-read timeout; the request deadline is checked between reads, so this
 # only bounds how late a timeout or close() is noticed.
 _READ_SLICE_S: Final = 0.02
+# After a timed-out request its answer may still come. The next request waits for the
+# line to stay quiet this long first: a flush alone misses bytes still in the driver's
+# queue (a pty hands written bytes to the reader a few milliseconds later under load).
+_QUIET_AFTER_TIMEOUT_S: Final = 0.1
 
 
 def _command_name(command: int) -> str:
     return _COMMAND_NAMES.get(command, f"command 0x{command:02X}")
 
 
-def _discard_rest(port: Any, deadline: float) -> None:
-    """Read and drop bytes until one read slice passes without any (or ``deadline``).
+def _discard_rest(port: Any, deadline: float, quiet_s: float = _READ_SLICE_S) -> None:
+    """Read and drop bytes until ``quiet_s`` passes without any (or ``deadline``).
 
     A bad answer is refused at its first bad byte while the rest of it may still be on
     the way; with no start byte to resynchronise on, that rest would otherwise arrive
     after the next request's flush and be read as the start of the next answer.
     """
-    while time.monotonic() < deadline and port.read(max(1, port.in_waiting)):
-        pass
+    quiet_until = time.monotonic() + quiet_s
+    while (now := time.monotonic()) < deadline and now < quiet_until:
+        if port.read(max(1, port.in_waiting)):
+            quiet_until = time.monotonic() + quiet_s
 
 
 class UwbTag:
@@ -116,6 +122,7 @@ class UwbTag:
         self._lock = threading.Lock()
         self._serial: Any = None
         self._closed = threading.Event()
+        self._answer_may_be_late = False
         if open_now:
             with self._lock:
                 self._open()
@@ -201,6 +208,9 @@ class UwbTag:
 
     def _exchange(self, port: Any, command: int, frame: bytes, timeout_s: float) -> Response:
         # A late answer to an earlier, timed-out request would be misread as this one's.
+        if self._answer_may_be_late:
+            _discard_rest(port, time.monotonic() + timeout_s, _QUIET_AFTER_TIMEOUT_S)
+            self._answer_may_be_late = False
         port.reset_input_buffer()
         port.write(frame)
         deadline = time.monotonic() + timeout_s
@@ -217,6 +227,7 @@ class UwbTag:
             if response is not None:
                 return response
             if time.monotonic() >= deadline:
+                self._answer_may_be_late = True
                 got = f"{len(buffer)} byte(s) {buffer.hex(' ')}" if buffer else "nothing"
                 raise DeviceTimeoutError(
                     f"{self.url}: no complete answer to {_command_name(command)} within "

@@ -19,12 +19,16 @@ import pytest
 PHYSICAL_DEMO_S = 15.0
 TESTS = Path(__file__).resolve().parent
 
-# The suite runs in two pytest-xdist workers (pyproject.toml: -n 2 --dist loadgroup).
-# Tests that start fleets, sessions, ptys or threads with deadlines all go to one worker,
-# one after another, as they ran before; these modules compute only (numbers, files,
-# parsers, short CLI runs without timing) and go to the other, which lowers its own CPU
-# priority (nice 10: a tenth of a normal process's share when both want the CPU) before
-# its first test, so it takes mostly the cycles the fleet tests leave idle.
+# The suite runs in three pytest-xdist workers (pyproject.toml: -n 3 --dist loadgroup),
+# one group of tests each. "fleet": the tests that judge a running fleet's timing (the
+# margin's two sides, the demo's latencies, the arming), one after another as they ran
+# before. "fleet-b": tests that start fleets, sessions and ptys but whose judgements
+# have room for a second fleet on the other core (faults named by their holds, the
+# recorder, TLS, the tools). "compute": these modules compute only (numbers, files,
+# parsers, short CLI runs without timing); their worker lowers its own CPU priority
+# (nice 10: a tenth of a normal process's share when both want the CPU) before its first
+# test, so it takes mostly the cycles the fleet tests leave idle. A single process
+# (-n 0) runs everything in turn.
 COMPUTE_ONLY = frozenset({
     "analysis/test_asbuilt_cap.py", "analysis/test_damping.py",
     "analysis/test_formation.py", "analysis/test_gain_design.py",
@@ -46,15 +50,32 @@ COMPUTE_ONLY = frozenset({
     "security/test_security_cli.py", "security/test_zenoh_config.py",
     "test_layers.py",
 })
+FLEET_B = frozenset({
+    "docs/test_hardware_guide.py",
+    "faults/test_devices_and_clocks.py", "faults/test_emulator_control.py",
+    "faults/test_links_and_processes.py",
+    "firmware_iface/test_uwb.py", "firmware_iface/test_motor.py",
+    "net/test_netns_router.py",
+    "ops/test_doctor.py", "ops/test_identify.py", "ops/test_launch_layout.py",
+    "ops/test_live_view.py", "ops/test_monitor.py", "ops/test_say_why.py",
+    "recording/test_record_without_config.py", "recording/test_recorder.py",
+    "recording/test_replay.py",
+    "runtime/test_multi_agent.py", "runtime/test_startup_backoff.py",
+    "security/test_demo_secure.py", "security/test_tls.py", "security/test_usrpwd.py",
+    "sim_hw/test_emulator.py", "sim_hw/test_netem_control.py",
+})
 _NICE = 10
 
 
-def _compute_only(item: pytest.Item) -> bool:
+def _relative(item: pytest.Item) -> str:
     try:
-        rel = Path(str(item.path)).resolve().relative_to(TESTS).as_posix()
+        return Path(str(item.path)).resolve().relative_to(TESTS).as_posix()
     except ValueError:
-        return False
-    return rel in COMPUTE_ONLY
+        return ""
+
+
+def _compute_only(item: pytest.Item) -> bool:
+    return _relative(item) in COMPUTE_ONLY
 
 
 # The computations' hang guard: their worker yields the CPU to the fleet tests, so a
@@ -65,7 +86,8 @@ COMPUTE_TIMEOUT_S = 900
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         compute = _compute_only(item)
-        item.add_marker(pytest.mark.xdist_group("compute" if compute else "fleet"))
+        group = "compute" if compute else "fleet-b" if _relative(item) in FLEET_B else "fleet"
+        item.add_marker(pytest.mark.xdist_group(group))
         if compute and item.get_closest_marker("timeout") is None:
             item.add_marker(pytest.mark.timeout(COMPUTE_TIMEOUT_S))
 
@@ -84,7 +106,7 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
             os.setpriority(os.PRIO_PROCESS, 0, 0)
         except PermissionError:
             pytest.fail("this worker runs at nice 10 and cannot go back for a fleet test: "
-                        "run the suite with -n 2 --dist loadgroup, or in one process with -n 0")
+                        "run the suite with -n 3 --dist loadgroup, or in one process with -n 0")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -13,7 +13,9 @@ that ``fleet --help`` and the light commands start quickly. Exit codes: see
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import os
+import signal
 import sys
 import traceback
 from collections.abc import Sequence
@@ -79,6 +81,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return EXIT_USAGE
+    # `kill -USR1 <pid>` prints every thread's stack to stderr: what a process that
+    # does not stop is waiting for, without a debugger on the robot
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     zenoh_file = getattr(args, "zenoh_config", None)
     if zenoh_file:
         # add_zenoh_flags checks its -c as it parses; a command's own -c (fleet router's)

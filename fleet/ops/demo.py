@@ -674,7 +674,11 @@ def _print_summary(summary: dict[str, Any], err: Console) -> None:
                 f"flush): {', '.join(unfinished)}; see logs/agent-<id>.log",
                 highlight=False,
             )
-    bad = {r: p["exit_code"] for r, p in summary["per_robot"].items() if p["exit_code"] != 0}
+    codes = {r: p["exit_code"] for r, p in summary["per_robot"].items()}
+    never = [r for r, c in codes.items() if c is None]
+    if never:  # interrupted before their process was started
+        err.print(f"agents never started: {', '.join(never)}", highlight=False)
+    bad = {r: c for r, c in codes.items() if c not in (0, None)}
     if bad:
         err.print(
             "[red]agents that did not exit cleanly[/] (exit code; -9: killed after "

@@ -626,6 +626,19 @@ def test_split_answers_are_reassembled(emulated: EmulatedUwbTag, client: UwbTag)
     assert client.get_update_rate() == UpdateRate(0.1, 1.0)
 
 
+def test_a_late_answer_after_a_timeout_is_not_taken_for_the_next_one(
+    emulated: EmulatedUwbTag, client: UwbTag
+) -> None:
+    # The answer comes 50 ms after the client gave up, while the next request is
+    # already being made: without the wait for a quiet line it is read as that answer.
+    emulated.answer_faults = AnswerFaults(delay_s=client.timeout_s + 0.05)
+    with pytest.raises(DeviceTimeoutError, match="dwm_upd_rate_get"):
+        client.get_update_rate()
+    emulated.answer_faults = AnswerFaults()
+    assert _near(client.pos_get(), TRUE)
+    assert client.get_update_rate() == UpdateRate(0.1, 1.0)
+
+
 def test_delayed_answers_work_within_the_timeout_and_time_out_beyond(
     emulated: EmulatedUwbTag, client: UwbTag
 ) -> None:

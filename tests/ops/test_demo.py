@@ -336,7 +336,15 @@ def _interrupt_demo(tmp_path: Path, ready: Path, what: str, settle_s: float = 0.
             assert not unless.exists()
         time.sleep(settle_s)  # settle_s > 0: let the robots move
         proc.send_signal(signal.SIGINT)
-        _out, err = proc.communicate(timeout=60)
+        try:
+            _out, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # the demo prints where each thread waits
+            time.sleep(1.0)
+            proc.kill()
+            err = proc.communicate()[1]
+            tail = err.decode()[-6000:]
+            raise AssertionError(f"the demo did not stop in 60 s:\n{tail}") from None
     finally:
         if proc.poll() is None:
             proc.kill()

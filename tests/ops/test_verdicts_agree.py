@@ -2,11 +2,17 @@
 summary judge the running default demo on the same model, each on its own input.
 
 `fleet analyze` takes the configured delays, `fleet ping` its default one-way estimate
-(half the round trip), the monitor and the demo the agents' mean ages at use; each turns
-its measurement into transport delays (fleet.analysis.margin) and the as-built verdict
-adds the rest. Measured on this machine (the physical experiment, zeta in [1, 2]):
-configured x1.147, ping x1.061, monitor x1.102, demo x1.118; the whole round trip would
-give x0.52.
+(half the worst round trip), the monitor and the demo the agents' mean ages at use; each
+turns its measurement into transport delays (fleet.analysis.margin) and the as-built
+verdict adds the rest.
+
+The model is one: each tool's margin is the as-built verdict on the delays it reports
+having judged. The inputs differ by what this computer adds: on an idle machine the
+margins were configured x1.147, ping x1.061, monitor x1.102, demo x1.118 (k3 = 0); on
+the CI machine with the other test worker busy, configured x1.309, ping x1.030 (one
+round trip stalled by the scheduler is the worst sample), monitor x1.181, demo x1.178
+(k3 = 1). So the test holds the model to the digit and each input to a band around the
+configured delay, not the margins to one another.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import pytest
 from rich.console import Console
 
 from fleet.analysis.analyze import analyze
+from fleet.analysis.margin import with_delays
 from fleet.config import load_config
 from fleet.ops.demo import run_demo
 from fleet.ops.launch import LocalFleet
@@ -73,5 +80,31 @@ def test_the_tools_agree_on_one_running_default_demo(tmp_path: Path) -> None:
     }
     assert configured["delays"]["stable"] and ping["stable"]
     assert monitor["stable"] and demo["stable"], margins
-    assert max(margins.values()) <= 1.15 * min(margins.values()), margins
+    configured_s = {(d.source, d.target): d.delay for d in cfg.directed_links()}
+    half_period = 0.5 / cfg.fleet.rate_hz
+    judged = {
+        "ping": {(r["from"], r["to"]): r["delay_s"] for r in ping["link_delays"]},
+        # the mean ages at use, less the mean wait for the tick (fleet.analysis.margin)
+        **{tool: {(r["from"], r["to"]): max(0.0, r["age_ms"] / 1e3 - half_period)
+                  for r in rows}
+           for tool, rows in (("demo", summary["links"]), ("monitor", seen["monitor"]["links"]))},
+    }
+    extra_ms: dict[str, dict[tuple[str, str], float]] = {}
+    for tool, delays in judged.items():
+        assert set(delays) == set(configured_s), tool
+        # one model: the margin is the as-built verdict on the delays the tool judged
+        again = analyze(with_delays(cfg, delays))["delays"]["delay_scale_margin"]
+        assert again == pytest.approx(margins[tool], rel=2e-3), (tool, margins)
+        extra_ms[tool] = {k: round((d - configured_s[k]) * 1e3, 1) for k, d in delays.items()}
+    # Each input is the configured delay plus what the machine adds. A mean age less the
+    # mean wait for the tick is off by up to half a period on a link whose two robots
+    # tick in a fixed phase; ping's worst sample is never below the link's delay. A
+    # wrong conversion (the whole round trip: 63-82 ms more) falls outside.
+    tick_ms = half_period * 1e3
+    for tool, extra in extra_ms.items():
+        low, high = (-1.0, 25.0) if tool == "ping" else (-tick_ms - 1.0, tick_ms + 12.0)
+        assert all(low <= e <= high for e in extra.values()), (tool, extra_ms)
+    # more delay, less margin: no tool judges the fleet much safer than configured (a
+    # little is the luck of the ticks' phases on the link that limits the margin)
+    assert max(margins.values()) <= 1.05 * margins["configured"], margins
     _assert_cleaned_up(tmp_path / "run")
