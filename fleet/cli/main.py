@@ -13,6 +13,7 @@ that ``fleet --help`` and the light commands start quickly. Exit codes: see
 from __future__ import annotations
 
 import argparse
+import contextlib
 import faulthandler
 import os
 import signal
@@ -82,8 +83,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return EXIT_USAGE
     # `kill -USR1 <pid>` prints every thread's stack to stderr: what a process that
-    # does not stop is waiting for, without a debugger on the robot
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    # does not stop is waiting for, without a debugger on the robot (not where stderr
+    # is no file, as when main() runs inside another program that captures it)
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr.fileno(), all_threads=True)
     zenoh_file = getattr(args, "zenoh_config", None)
     if zenoh_file:
         # add_zenoh_flags checks its -c as it parses; a command's own -c (fleet router's)

@@ -523,13 +523,13 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     import datetime
-    import signal
     from importlib import resources
 
     from fleet.analysis.formation import ring_config
     from fleet.cli.common import check_output
     from fleet.config import parse_config
     from fleet.ops.demo import run_demo
+    from fleet.runtime.procs import Interrupt
 
     if args.out is not None:
         # before the emulator, the agents and the run: a directory that cannot be made
@@ -562,18 +562,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.foxglove is not None:
         _foxglove_first(args.foxglove, "demo")
 
-    def on_term(signum: int, frame: object) -> None:
-        # SIGTERM ends the run as Ctrl-C does: agents first, then the emulator, summary kept
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, on_term)
-    try:
+    # SIGTERM ends the run as Ctrl-C does: agents first, then the emulator, summary kept
+    with Interrupt().installed() as interrupt:
         summary = run_demo(
             cfg, run_dir=run_dir, duration_s=args.duration, seed=args.seed, source=source,
             record=not args.no_record, foxglove=args.foxglove, secure=args.secure,
+            interrupt=interrupt,
         )
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     if args.json:
         print(json.dumps(summary))
     if summary["interrupted"]:

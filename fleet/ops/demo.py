@@ -66,6 +66,7 @@ from fleet.ops.why import (
     too_slow_note,
     world_lag,
 )
+from fleet.runtime.procs import Interrupt
 
 __all__ = ["DemoObserver", "run_demo", "simulate_like"]
 
@@ -243,8 +244,12 @@ def run_demo(
     record: bool = True,
     foxglove: tuple[str, int] | None = None,
     secure: bool = False,
+    interrupt: Interrupt | None = None,
 ) -> dict[str, Any]:
     """Run the demo (module doc) and return its summary; raises FleetError on failure.
+
+    ``interrupt``: the command's Ctrl-C (:class:`~fleet.runtime.procs.Interrupt`),
+    checked at every wait, so that one dropped on the way still stops the run.
 
     ``foxglove``: (host, port) of a Foxglove live view of the run
     (:class:`~fleet.ops.live_view.LiveView`, on the demo's own session), from the moment
@@ -275,6 +280,7 @@ def run_demo(
         progress=progress,
         record=record,
         secure=secure,
+        interrupt=interrupt,
     )
     obs = DemoObserver(cfg)
     lag = LagWatch(fleet.truth_path)  # the emulated world behind the wall clock
@@ -286,9 +292,11 @@ def run_demo(
     # the configured delays judged while the fleet starts: said before the run begins
     before = _ConfiguredVerdict(cfg, progress)
     pre_verdict: dict[str, Any] | None = None
+    check = interrupt.check if interrupt is not None else lambda: None
     try:
         before.start()
         fleet.start()
+        check()
         zconf = fleet.tool_zenoh_config()  # the run's operator when secured
         bus = Bus(cfg.key_prefix, None, zconf).open()
         # the 10 Hz poses: enough for a view, and no load on the agents' full-rate States
@@ -300,12 +308,12 @@ def run_demo(
             view = LiveView.on_bus(cfg, bus, *foxglove).start()
             progress(f"Foxglove live view on {view.url}")
         try:
-            _wait_alive(bus, fleet, cfg, progress)
+            _wait_alive(bus, fleet, cfg, progress, check)
         except FleetError as exc:  # an agent that gave up on its devices: say if slow
             raise FleetError(f"{exc}{slow_suffix(lag, len(cfg.robots), source)}") from None
         fleet.write_endpoints()
         progress(f"all {len(cfg.robots)} agents up; endpoints in {fleet.endpoints_path}")
-        pre_verdict = before.report()
+        pre_verdict = before.report(check)
         if on_ready is not None:
             on_ready(fleet)
         started_at = time.monotonic()
@@ -318,6 +326,7 @@ def run_demo(
             ) if live_ok else _NoLive() as live:
                 next_log = started_at + _LOG_EVERY_S
                 while (ran_s := time.monotonic() - started_at) < duration_s:
+                    check()
                     dead = [n for n in fleet.dead() if n.startswith("agent-") or n == "record"]
                     if dead:
                         name = dead[0]
@@ -334,11 +343,15 @@ def run_demo(
         except KeyboardInterrupt:
             interrupted = True
             progress("interrupted: stopping the fleet")
+            if interrupt is not None:
+                interrupt.handled()
     except KeyboardInterrupt:
         # Ctrl-C while the fleet starts: stop what has started, and still write the
         # summary of what ran (nothing, or the first seconds) and keep the recording.
         interrupted = True
         progress("interrupted while starting: stopping what has started")
+        if interrupt is not None:
+            interrupt.handled()
     finally:
         ended_wall_s = time.time() if fleet.started else None
         if view is not None:
@@ -383,9 +396,13 @@ class _ConfiguredVerdict:
         except Exception as exc:  # the check must not stop the demo
             log.warning("the configured delays' verdict failed: %s", exc)
 
-    def report(self, timeout_s: float = 30.0) -> dict[str, Any] | None:
-        """Say the verdict (waiting for it up to ``timeout_s``); None if there is none."""
-        self._thread.join(timeout_s)
+    def report(self, check: Callable[[], None], timeout_s: float = 30.0) -> dict[str, Any] | None:
+        """Say the verdict (waiting for it up to ``timeout_s``, ``check`` called while
+        waiting: the command's Ctrl-C); None if there is none."""
+        deadline = time.monotonic() + timeout_s
+        while self._thread.is_alive() and time.monotonic() < deadline:
+            check()
+            self._thread.join(min(0.2, max(0.0, deadline - time.monotonic())))
         r = self.result
         if r is None or r["delays"].get("stable") is None:
             return None
@@ -436,11 +453,13 @@ def _one_line(
 
 
 def _wait_alive(
-    bus: Bus, fleet: LocalFleet, cfg: FleetConfig, progress: Callable[[str], None]
+    bus: Bus, fleet: LocalFleet, cfg: FleetConfig, progress: Callable[[str], None],
+    check: Callable[[], None],
 ) -> None:
     want = set(cfg.robot_ids)
     deadline = time.monotonic() + _ALIVE_TIMEOUT_S
     while True:
+        check()
         dead = fleet.dead()
         if dead:
             raise FleetError(f"{dead[0]} exited while starting: {fleet.tail(dead[0], 1)}")

@@ -78,7 +78,7 @@ from typing import IO, TYPE_CHECKING, Any, Self
 
 from fleet.config import FleetConfig, to_toml
 from fleet.errors import ConfigError, FleetError
-from fleet.runtime.procs import die_with_parent
+from fleet.runtime.procs import Interrupt, die_with_parent
 from fleet.runtime.realtime import realtime_refusal
 
 if TYPE_CHECKING:
@@ -325,6 +325,8 @@ class LocalFleet:
     record: bool = False
     layout: AgentLayout | None = None
     secure: bool = False
+    # the command's Ctrl-C, checked before each start and in each wait of start()
+    interrupt: Interrupt | None = None
 
     def __post_init__(self) -> None:
         self.run_dir = Path(self.run_dir)
@@ -708,7 +710,12 @@ class LocalFleet:
 
     # -- helpers -----------------------------------------------------------------------
 
+    def _check_interrupt(self) -> None:
+        if self.interrupt is not None and not self._stopped:
+            self.interrupt.check()
+
     def _spawn(self, name: str, cmd: list[str], *, append: bool = False) -> _Child:
+        self._check_interrupt()
         log_path = self.log_dir / f"{name}.log"
         log_file = open(log_path, "ab" if append else "wb")  # noqa: SIM115  # closed in stop()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -730,6 +737,7 @@ class LocalFleet:
     def _wait_json(self, path: Path, name: str) -> Any:
         deadline = time.monotonic() + _START_TIMEOUT_S
         while time.monotonic() < deadline:
+            self._check_interrupt()
             if path.exists():
                 with contextlib.suppress(ValueError, OSError):
                     return json.loads(path.read_text(encoding="utf-8"))

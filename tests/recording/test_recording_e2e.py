@@ -105,9 +105,12 @@ def test_demo_recording_has_every_channel_count_and_sequence(
         expected = rate * span_s + 1
         print(f"{rid}: {len(msgs)} states over {span_s:.2f} s, {expected:.0f} expected")
         assert span_s > DEMO_S * 0.8
-        assert abs(len(msgs) - expected) <= 0.02 * expected
+        # every State the agent published while recorded: one number each, none missing
         seqs = [m.sequence for m in msgs]
-        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+        # and the agent kept roughly its rate: 48.3 Hz (752 States in 15.6 s) was
+        # measured with a second fleet's tests on the other core, 50 Hz on its own
+        assert len(msgs) >= 0.9 * expected
         raws = by_topic["raw/" + key]
         assert len(raws) == len(msgs)
         for m, raw in zip(msgs, raws, strict=True):
