@@ -7,10 +7,12 @@ pyserial URL). Without the options the same tests run against the emulator.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,15 +22,17 @@ PHYSICAL_DEMO_S = 15.0
 TESTS = Path(__file__).resolve().parent
 
 # The suite runs in three pytest-xdist workers (pyproject.toml: -n 3 --dist loadgroup),
-# one group of tests each. "fleet": the tests that judge a running fleet's timing (the
-# margin's two sides, the demo's latencies, the arming), one after another as they ran
-# before. "fleet-b": tests that start fleets, sessions and ptys but whose judgements
-# have room for a second fleet on the other core (faults named by their holds, the
-# recorder, TLS, the tools). "compute": these modules compute only (numbers, files,
-# parsers, short CLI runs without timing); their worker lowers its own CPU priority
-# (nice 10: a tenth of a normal process's share when both want the CPU) before its first
-# test, so it takes mostly the cycles the fleet tests leave idle. A single process
-# (-n 0) runs everything in turn.
+# one group of tests each: "fleet" and "fleet-b" start fleets, sessions and ptys;
+# "compute" (COMPUTE_ONLY) computes only (numbers, files, parsers, short CLI runs without
+# timing), and its worker lowers its own CPU priority (nice 10: a tenth of a normal
+# process's share when both want the CPU) before its first test, so it takes mostly the
+# cycles the fleet tests leave idle. The two fleet workers run side by side, except the
+# tests that judge a fleet's timing (TIMING: the margin's two sides, latencies, clock
+# offsets, rates): each of those runs with no other fleet test beside it (a file lock,
+# exclusive for them, shared for the others). Beside a second fleet they failed: a
+# clock offset 1.12 ms off against 1 ms, the fleet at x1.15 of its margin decaying,
+# 366 wheel reports where 400 come on a quiet core. A single process (-n 0) runs
+# everything in turn.
 COMPUTE_ONLY = frozenset({
     "analysis/test_asbuilt_cap.py", "analysis/test_damping.py",
     "analysis/test_formation.py", "analysis/test_gain_design.py",
@@ -64,6 +68,17 @@ FLEET_B = frozenset({
     "security/test_demo_secure.py", "security/test_tls.py", "security/test_usrpwd.py",
     "sim_hw/test_emulator.py", "sim_hw/test_netem_control.py",
 })
+TIMING = frozenset({
+    "control/test_damping_emulated.py",
+    "faults/test_clock_step_in_process.py", "faults/test_devices_and_clocks.py",
+    "faults/test_links_and_processes.py",
+    "net/test_survey.py", "net/test_clock_sync.py",
+    "ops/test_arming_e2e.py", "ops/test_asbuilt_boundary.py", "ops/test_demo.py",
+    "ops/test_identify.py", "ops/test_ping_e2e.py", "ops/test_verdicts_agree.py",
+    "recording/test_recording_e2e.py",
+    "runtime/test_agent.py", "runtime/test_arming.py", "runtime/test_arming_election.py",
+    "runtime/test_gc_pauses.py", "runtime/test_realtime.py",
+})
 _NICE = 10
 
 
@@ -90,6 +105,30 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         item.add_marker(pytest.mark.xdist_group(group))
         if compute and item.get_closest_marker("timeout") is None:
             item.add_marker(pytest.mark.timeout(COMPUTE_TIMEOUT_S))
+
+
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    """A fleet test holds the run's lock file while it runs, set-up (a module's shared
+    fleet too) and teardown included: exclusively if it judges timing (TIMING), shared
+    otherwise. Outermost hook: the wait comes before the test's timeout starts."""
+    if not os.environ.get("PYTEST_XDIST_WORKER") or _compute_only(item):
+        yield
+        return
+    mode = fcntl.LOCK_EX if _relative(item) in TIMING else fcntl.LOCK_SH
+    with open(_lock_path(item.config), "a+b") as lock:
+        fcntl.flock(lock, mode)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _lock_path(config: pytest.Config) -> Path:
+    # each worker's base temp is <the run's>/<worker id>: the run's is shared, and pytest
+    # removes it with the rest of an old run's temporary files
+    factory: pytest.TempPathFactory = config._tmp_path_factory  # type: ignore[attr-defined]
+    return factory.getbasetemp().parent / "fleet-tests.lock"
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
