@@ -68,17 +68,21 @@ FLEET_B = frozenset({
     "security/test_demo_secure.py", "security/test_tls.py", "security/test_usrpwd.py",
     "sim_hw/test_emulator.py", "sim_hw/test_netem_control.py",
 })
-TIMING = frozenset({
-    "control/test_damping_emulated.py",
+# Node ids, or their files: the tests that failed beside a second fleet, and those that
+# judge a latency, a clock offset or a margin's side as they do. Any test on the shared
+# physical demo (its latencies are judged) counts too: the first one runs it.
+TIMING = (
     "faults/test_clock_step_in_process.py", "faults/test_devices_and_clocks.py",
-    "faults/test_links_and_processes.py",
     "net/test_survey.py", "net/test_clock_sync.py",
-    "ops/test_arming_e2e.py", "ops/test_asbuilt_boundary.py", "ops/test_demo.py",
-    "ops/test_identify.py", "ops/test_ping_e2e.py", "ops/test_verdicts_agree.py",
-    "recording/test_recording_e2e.py",
-    "runtime/test_agent.py", "runtime/test_arming.py", "runtime/test_arming_election.py",
+    "ops/test_asbuilt_boundary.py", "ops/test_verdicts_agree.py",
+    "ops/test_demo.py::test_agent_with_an_offset_clock_still_converges",
+    "ops/test_identify.py::test_identify_recovers_the_emulated_lag",
+    "ops/test_ping_e2e.py::test_ping_measures_the_physical_experiment",
+    "runtime/test_agent.py::test_agents_run_together",
+    "runtime/test_agent.py::test_run_together_keeps",
+    "runtime/test_agent.py::test_a_missed_deadline",
     "runtime/test_gc_pauses.py", "runtime/test_realtime.py",
-})
+)
 _NICE = 10
 
 
@@ -110,18 +114,24 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.hookimpl(hookwrapper=True, tryfirst=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
     """A fleet test holds the run's lock file while it runs, set-up (a module's shared
-    fleet too) and teardown included: exclusively if it judges timing (TIMING), shared
+    fleet too) and teardown included: exclusively if it judges timing, shared
     otherwise. Outermost hook: the wait comes before the test's timeout starts."""
     if not os.environ.get("PYTEST_XDIST_WORKER") or _compute_only(item):
         yield
         return
-    mode = fcntl.LOCK_EX if _relative(item) in TIMING else fcntl.LOCK_SH
+    mode = fcntl.LOCK_EX if _judges_timing(item) else fcntl.LOCK_SH
     with open(_lock_path(item.config), "a+b") as lock:
         fcntl.flock(lock, mode)
         try:
             yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _judges_timing(item: pytest.Item) -> bool:
+    node = f"{_relative(item)}::{item.name}"
+    return "physical_demo" in getattr(item, "fixturenames", ()) or any(
+        node.startswith(t if "::" in t else f"{t}::") for t in TIMING)
 
 
 def _lock_path(config: pytest.Config) -> Path:

@@ -78,6 +78,7 @@ def test_the_tools_agree_on_one_running_default_demo(tmp_path: Path) -> None:
         "monitor": monitor["delay_scale_margin"],
         "demo": demo["delay_scale_margin"],
     }
+    print("margins:", {k: round(v, 4) for k, v in margins.items()})
     assert configured["delays"]["stable"] and ping["stable"]
     assert monitor["stable"] and demo["stable"], margins
     configured_s = {(d.source, d.target): d.delay for d in cfg.directed_links()}
