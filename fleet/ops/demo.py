@@ -359,9 +359,14 @@ def run_demo(
                 view.stop()
             except Exception:  # the view failing must not cost the run its stop and summary
                 log.exception("the Foxglove live view")
+        stopping = time.monotonic()
         if bus is not None:
             bus.close()
         codes = fleet.stop()
+        if interrupted:
+            # the robots are still: said before the summary's work (verdict, model, plot)
+            progress(f"the fleet stopped in {time.monotonic() - stopping:.1f} s; "
+                     "writing the summary")
     return _finish(cfg, fleet, obs, codes, interrupted, ran_s, source, err, ended_wall_s,
                    pre_verdict)
 

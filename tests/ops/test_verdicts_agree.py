@@ -102,12 +102,19 @@ def test_the_tools_agree_on_one_running_default_demo(tmp_path: Path) -> None:
         extra_ms[tool] = {k: round((d - configured_s[k]) * 1e3, 1) for k, d in delays.items()}
     # Each input is the configured delay plus what the machine adds. A mean age less the
     # mean wait for the tick is off by up to half a period on a link whose two robots
-    # tick in a fixed phase; ping's worst sample is never below the link's delay. A
-    # wrong conversion (the whole round trip: 63-82 ms more) falls outside.
+    # tick in a fixed phase. Ping's worst half round trip is never below the mean of the
+    # pair's two delays (r2 -> r1 82 ms, r1 -> r2 77 ms: 79.5 ms either way). A wrong
+    # conversion (the whole round trip: 63-82 ms more) falls outside.
     tick_ms = half_period * 1e3
     for tool, extra in extra_ms.items():
-        low, high = (-1.0, 25.0) if tool == "ping" else (-tick_ms - 1.0, tick_ms + 12.0)
-        assert all(low <= e <= high for e in extra.values()), (tool, extra_ms)
+        for (src, dst), e in extra.items():
+            if tool == "ping":
+                d = configured_s[(src, dst)]
+                pair_ms = (configured_s.get((dst, src), d) - d) / 2 * 1e3
+                low, high = min(0.0, pair_ms) - 1.0, max(0.0, pair_ms) + 25.0
+            else:
+                low, high = -tick_ms - 1.0, tick_ms + 12.0
+            assert low <= e <= high, (tool, src, dst, extra_ms)
     # more delay, less margin: no tool judges the fleet much safer than configured (a
     # little is the luck of the ticks' phases on the link that limits the margin)
     assert max(margins.values()) <= 1.05 * margins["configured"], margins
