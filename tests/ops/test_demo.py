@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -356,7 +357,10 @@ def _interrupt_demo(tmp_path: Path, ready: Path, what: str, settle_s: float = 0.
 @pytest.mark.timeout(120)
 def test_ctrl_c_stops_everything_and_keeps_the_summary(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    _interrupt_demo(tmp_path, run_dir / "endpoints.json", "come up", settle_s=3.0)
+    err = _interrupt_demo(tmp_path, run_dir / "endpoints.json", "come up", settle_s=3.0)
+    # the demo says how long the fleet took to stop, before the summary's own work
+    stopped = re.search(rb"the fleet stopped in ([0-9.]+) s", err)
+    assert stopped is not None, err.decode()[-2000:]
     summary: dict[str, Any] = json.loads((run_dir / "summary.json").read_text())
     assert summary["interrupted"] is True
     assert summary["converged"] is False  # an interrupted run is not called converged
