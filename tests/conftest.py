@@ -73,7 +73,7 @@ FLEET_B = frozenset({
 # physical demo (its latencies are judged) counts too: the first one runs it.
 TIMING = (
     "faults/test_clock_step_in_process.py", "faults/test_devices_and_clocks.py",
-    "net/test_survey.py", "net/test_clock_sync.py",
+    "net/test_survey.py", "net/test_clock_sync.py", "net/test_netns_router.py",
     "ops/test_asbuilt_boundary.py", "ops/test_verdicts_agree.py",
     "ops/test_demo.py::test_agent_with_an_offset_clock_still_converges",
     "ops/test_identify.py::test_identify_recovers_the_emulated_lag",

@@ -312,8 +312,14 @@ def _build_emulator(
             "robots",
             f'no robot has motor = "{SIM_DEVICE}" or uwb = "{SIM_DEVICE}"; nothing to emulate',
         )
+    # The emulated room: the world's default (4 m x 5 m), grown to hold the fleet's own
+    # room (the geofence, or the anchors' footprint) when that reaches farther.
+    (_, _), (x1, y1) = cfg.room
+    default = WorldConfig()
     world_config = WorldConfig(
-        anchors=tuple(a.pos for a in cfg.uwb.anchors), motor_time_constant_s=args.motor_lag
+        anchors=tuple(a.pos for a in cfg.uwb.anchors), motor_time_constant_s=args.motor_lag,
+        room_width_m=max(default.room_width_m, x1),
+        room_length_m=max(default.room_length_m, y1),
     )
     try:
         starts, shift = shift_into_room([r.start for r in robots], world_config)

@@ -181,8 +181,11 @@ def test_agents_in_separate_namespaces_converge_through_a_router(tmp_path: Path)
             measured = {(lk["from"], lk["to"]) for lk in report["links"]}
             assert measured == {(d.source, d.target) for d in cfg.directed_links()}
             for lk in report["links"]:
-                # through the router on veths: fast links, a millisecond or so
-                assert 0 <= lk["one_way_ms"] < 20, lk
+                # through the router on veths: fast links, a millisecond or so; the worst
+                # of 20 samples stalled to 24.5 ms beside another fleet's test, still far
+                # below any configured delay (63-82 ms, which no netem adds here)
+                assert 0 <= lk["one_way_stats_ms"]["median"] < 10, lk
+                assert 0 <= lk["one_way_ms"] < 50, lk
             assert report["stable"] is True
     finally:
         for f in logs.values():

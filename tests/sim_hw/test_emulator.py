@@ -362,3 +362,25 @@ def test_cli_help_documents_the_signal_exit() -> None:
     text = " ".join(r.stdout.split())
     assert "usage: fleet emulate" in text and "--devices-json FILE" in text
     assert "exit 0 after a signal" in text
+
+
+def test_cli_room_grows_to_the_fleets_room(tmp_path: Path) -> None:
+    # starts 7 m apart: more than the default 4 m x 5 m world holds, inside the fleet's
+    # 8 m x 10 m room (its geofence): the emulated world is that room
+    config = tmp_path / "fleet.toml"
+    config.write_text(
+        '[[robots]]\nid = "a"\nstart = [0.5, 0.5]\n[[robots]]\nid = "b"\nstart = [7.5, 9.0]\n'
+        "[safety]\nroom = [[0.0, 0.0], [8.0, 10.0]]\n"
+    )
+    devices_json = tmp_path / "devices.json"
+    proc = _emulate(
+        "--config", str(config), "--devices-json", str(devices_json), "--duration", "0.3"
+    )
+    try:
+        out, err = proc.communicate(timeout=10.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    assert "shifted" not in err and "Ctrl-C to stop" in out
