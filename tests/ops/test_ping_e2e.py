@@ -106,11 +106,19 @@ def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
     for key in ("paper_tau_max", "exact_tau_max", "delay_scale_margin", "links"):
         assert key in report
     assert len(report["links"]) == len(cfg.directed_links())
+    configured_ms = {(d.source, d.target): d.delay * 1e3 for d in cfg.directed_links()}
     for row in report["links"]:
         want_ms = row["configured_delay_s"] * 1e3
+        # The stamps are the agents' fleet clocks, which their clock sync aligns by a
+        # two-way exchange: on a pair with two delays (r1 -> r2 77 ms, r2 -> r1 82 ms)
+        # that reads half the difference as an offset once it has settled, and a
+        # direction then measures up to that much off (CI: 79.53 ms on r1 -> r2).
+        back_ms = configured_ms.get((row["to"], row["from"]), want_ms)
+        skew_ms = abs(back_ms - want_ms) / 2.0
         # the proxy and two Zenoh hops add a few tenths of a ms; a loaded CI runner once
         # added 1.24 ms to a whole survey's median, so 2 ms
-        assert want_ms <= row["one_way_stats_ms"]["median"] < want_ms + 2.0, row
+        median = row["one_way_stats_ms"]["median"]
+        assert want_ms - skew_ms <= median < want_ms + skew_ms + 2.0, row
         assert row["processing_ms"] > 0.0  # the receiving agent's own step time
         assert row["sampling_ms"] == 20.0
         assert row["lost"] == 0
