@@ -180,7 +180,11 @@ class Settling:
 
 
 SETTLED_MPS = 0.01  # below this the disagreement is the estimates' noise, not a mode
-DECAYING_PER_S = -0.005  # a slower fall is a limit cycle's wobble, not a decay
+# A slower fall is a limit cycle's wobble, not a decay: above the margin the oscillation
+# grows into the speed limit and stays there, its envelope wobbling by some 0.006/s over
+# 12 s windows (0.379 -> 0.353 m/s RMS at x1.15 of the margin), where a decay below the
+# margin falls at about 0.1/s.
+DECAYING_PER_S = -0.02
 
 
 def settling(traj: Trajectories, window_s: float) -> Settling:
