@@ -271,6 +271,8 @@ def run_demo(
     def progress(message: str) -> None:
         err.print(f"[dim]fleet demo:[/] {message}", highlight=False)
 
+    # without the command's, one that no signal reaches: its checks never raise
+    interrupt = interrupt or Interrupt()
     fleet = LocalFleet(
         cfg,
         run_dir,
@@ -292,7 +294,7 @@ def run_demo(
     # the configured delays judged while the fleet starts: said before the run begins
     before = _ConfiguredVerdict(cfg, progress)
     pre_verdict: dict[str, Any] | None = None
-    check = interrupt.check if interrupt is not None else lambda: None
+    check = interrupt.check
     try:
         before.start()
         fleet.start()
@@ -343,15 +345,13 @@ def run_demo(
         except KeyboardInterrupt:
             interrupted = True
             progress("interrupted: stopping the fleet")
-            if interrupt is not None:
-                interrupt.handled()
+            interrupt.handled()
     except KeyboardInterrupt:
         # Ctrl-C while the fleet starts: stop what has started, and still write the
         # summary of what ran (nothing, or the first seconds) and keep the recording.
         interrupted = True
         progress("interrupted while starting: stopping what has started")
-        if interrupt is not None:
-            interrupt.handled()
+        interrupt.handled()
     finally:
         ended_wall_s = time.time() if fleet.started else None
         if view is not None:
