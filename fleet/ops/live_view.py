@@ -49,9 +49,11 @@ The server never slows the fleet:
   subscribes to, so a view nobody watches costs a wake-up;
 * the SDK keeps at most ``backlog`` messages per client (:func:`backlog_for`: a second
   of them) and drops the oldest when a client does not read (its
-  ``message_backlog_size``): a log call never waits for a client. (The connection's
-  socket buffers come before that queue: a client that stops reading still gets what
-  they hold first, measured at most of 10 s of this view, tools/bench/RESULTS.md);
+  ``message_backlog_size``): a log call never waits for a client. The kernel's send
+  buffer would otherwise come before that queue (Linux grows it to megabytes: a client
+  that stopped reading for 10 s found 90 % of them waiting), so the server's sockets
+  keep at most :data:`UNSENT_LIMIT_BYTES` unsent (``TCP_NOTSENT_LOWAT``,
+  :mod:`fleet.net.unsent_limit`) and the rest waits where the SDK can drop it;
 * in ``fleet demo`` the view's own monitor judges at nice 10 (:data:`VERDICT_NICE`,
   :meth:`LiveView.on_bus`): the as-built verdict, about 0.4 s of CPU each time the
   ages move and by far the view's largest cost, takes the CPU the fleet leaves first;
@@ -89,6 +91,7 @@ from fleet.errors import FleetError
 from fleet.net.bus import Bus
 from fleet.net.diag import RingStats
 from fleet.net.messages import State
+from fleet.net.unsent_limit import limit_unsent
 from fleet.ops.monitor import STALE_S, FleetMonitor
 from fleet.recording.mcap_layout import (
     JSON,
@@ -131,6 +134,9 @@ MONITOR_TOPIC: Final = "/fleet/monitor"
 JSONSCHEMA: Final = "jsonschema"
 TAP_QUEUE: Final = 4096  # poses and diags waiting for the view's thread
 SNAPSHOT_EVERY_S: Final = 1.0
+# a few of this view's messages (a scene is ~5 KB): a slow client is behind by about the
+# SDK's backlog, a second, not by what the kernel would hold
+UNSENT_LIMIT_BYTES: Final = 16 * 1024
 VERDICT_NICE: Final = 10  # CFS weight 110 against a nice-0 task's 1024
 LINK_SHIFT_M: Final = 0.04  # a link's line, moved to its right: both directions show
 DYNAMIC_LIFETIME_S: Final = 2  # an entity not sent again for this long disappears
@@ -526,6 +532,7 @@ class LiveView:
         self._server: Any = None
         self._context: foxglove.Context | None = None
         self._channels: dict[str, foxglove.Channel] = {}
+        self._unsent_limited = 0
         self._runner = ThreadRunner("fleet-live-view", self._run, what="live view thread",
                                     logger=log)
 
@@ -574,6 +581,8 @@ class LiveView:
             reason = str(exc).removeprefix("FoxgloveError: ")
             raise FleetError(f"--foxglove {self.host}:{self._port}: cannot listen ({reason}); "
                              "give a free port, e.g. --foxglove 8766") from None
+        # the listening socket: each connection it accepts inherits the limit
+        self._limit_unsent()
         try:
             if self._owns_monitor:
                 self.monitor.start()
@@ -670,7 +679,15 @@ class LiveView:
             self._log(SCENE_TOPIC, scene_update(t_ns, self.geometry, shown, self._snapshot),
                       t_ns)
 
+    def _limit_unsent(self) -> None:
+        # also every second (_publish_snapshot), for a connection accepted before the
+        # listener had the limit; the count says whether this platform has it at all
+        n = limit_unsent(self.port, UNSENT_LIMIT_BYTES) if self._server is not None else 0
+        with self._lock:
+            self._unsent_limited = n
+
     def _publish_snapshot(self) -> None:
+        self._limit_unsent()
         snap = self.monitor.snapshot()
         self._snapshot = snap
         if self._wanted(MONITOR_TOPIC):
@@ -711,6 +728,7 @@ class LiveView:
                 "tap_drops": counts.tap_drops,
                 "ticks": counts.ticks,
                 "late_ticks": counts.late_ticks,
+                "unsent_limit": {"bytes": UNSENT_LIMIT_BYTES, "sockets": self._unsent_limited},
             }
         p50, p99 = (np.percentile(work, [50, 99]) * 1e3) if work.size else (math.nan,) * 2
         out["work_ms"] = {"p50": float(p50), "p99": float(p99),

@@ -425,6 +425,42 @@ def test_live_view_serves_a_fleet(official_schemas: dict[str, dict[str, Any]] | 
     assert stats["tap_drops"] == 0
 
 
+def test_a_client_that_stops_reading_is_behind_by_the_backlog_not_the_kernels_buffer() -> None:
+    """A client with a 4 KiB receive buffer subscribes to everything and reads nothing for
+    6 s of a four-robot fleet. When it reads again, what waited for it is at most the
+    SDK's backlog (a second of the view) and what the sockets may hold unsent (16 KiB,
+    a few dozen messages): the rest was dropped. Without the limit on the server's
+    unsent bytes the kernel's send buffer, grown to megabytes, held all 6 s."""
+    cfg = load_config(PHYSICAL)
+    with _Fleet(cfg) as fleet:
+        url = fleet.view.url
+        stuck = FoxgloveClient(url, rcvbuf=4096)
+        stuck.subscribe(list(stuck.wait_channels(4 + 2 * len(cfg.robots))))
+        _wait(lambda: fleet.view.stats()["subscriptions"].get("/poses") == 1, 10, "subscribed")
+        before = fleet.view.stats()["published"]
+        started = time.monotonic()
+        while time.monotonic() - started < 6.0:
+            fleet.publish_poses()
+            if fleet.seq % 10 == 0:
+                fleet.publish_diags({})
+            time.sleep(0.1)
+        after = fleet.view.stats()
+        resumed_ns = time.time_ns()
+        stuck.read()
+        _wait(lambda: any(m.log_ns > resumed_ns for m in stuck.messages()), 10, "live again")
+        stuck.close()
+    published = sum(after["published"].values()) - sum(before.values())
+    waited = [m for m in stuck.messages() if m.log_ns <= resumed_ns]
+    print(f"published {published} in the stall; {len(waited)} waited "
+          f"(backlog {fleet.view.backlog}); unsent limit {after['unsent_limit']}")
+    assert after["unsent_limit"]["sockets"] >= 2  # the listener and the connection
+    assert published > 5 * fleet.view.backlog  # six seconds of the view were published
+    assert len(waited) <= fleet.view.backlog + 60, (len(waited), published)
+    # and what waited is mostly the last second: the middle of the stall was dropped
+    recent = sum(m.log_ns > resumed_ns - 2_000_000_000 for m in waited)
+    assert recent >= 0.5 * len(waited), (recent, len(waited))
+
+
 def test_addresses_and_the_loopback_note() -> None:
     from fleet.cli.ops import FOXGLOVE_DEFAULT, foxglove_address
 
@@ -593,6 +629,9 @@ def test_demo_with_clients(
           10, "live again")
     assert stuck.error is None, repr(stuck.error)
     stuck.close()
+    # what waited for it is about a second of the view, not the whole stall
+    waited = sum(m.log_ns <= resumed_ns for m in stuck.messages())
+    assert waited <= backlog_for(len(cfg.robots)) + 60, waited
     assert any(m.log_ns > resumed_ns for m in a.messages()), "the demo ended too soon"
     out, _ = proc.communicate(timeout=120)
     a.close()
