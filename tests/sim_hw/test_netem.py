@@ -87,14 +87,26 @@ class Added(list[float]):
 
 def _added_delays_ms(proxied: socket.socket, direct: socket.socket, n: int) -> Added:
     """The proxy's added delay per message, interleaved with direct ones (:class:`Added`)."""
-    through, plain = [], []
+    return _added_beside([proxied], direct, n)[0]
+
+
+def _added_beside(proxied: list[socket.socket], direct: socket.socket, n: int) -> list[Added]:
+    """:func:`_added_delays_ms` for several proxies at once, their messages interleaved:
+    a reference proxy with a fixed delay then measures, side by side, what this
+    machine's thread wake-ups add to every proxy's delay at that moment."""
+    through: list[list[float]] = [[] for _ in proxied]
+    plain = []
     for i in range(n):
         payload = struct.pack("<I", i) * 4
-        through.append(_roundtrip(proxied, payload))
+        for sock, times in zip(proxied, through, strict=True):
+            times.append(_roundtrip(sock, payload))
         plain.append(_roundtrip(direct, payload))
     base, floor = statistics.median(plain), min(plain)
-    out = Added((t - base) * MS for t in through)
-    out.at_least = [(t - floor) * MS for t in through]
+    out = []
+    for times in through:
+        added = Added((t - base) * MS for t in times)
+        added.at_least = [(t - floor) * MS for t in times]
+        out.append(added)
     return out
 
 
@@ -174,15 +186,28 @@ def test_jitter_bounds_on_the_wire(echo_server: TcpServer) -> None:
     proxy = Proxy(
         LOCALHOST, echo_server.port, forward=Impairment(delay_ms=5.0, jitter_ms=3.0), seed=7
     )
-    with proxy, _connect(proxy.port) as proxied, _connect(echo_server.port) as direct:
-        added = _added_delays_ms(proxied, direct, 40)
+    reference = Proxy(LOCALHOST, echo_server.port, forward=Impairment(delay_ms=5.0))
+    with proxy, reference, _connect(proxy.port) as proxied, \
+            _connect(reference.port) as steady, _connect(echo_server.port) as direct:
+        added, fixed = _added_beside([proxied, steady], direct, 40)
     # One message in flight at a time, so ordering never clamps a draw: the added
-    # delay is the jitter's own distribution, 2..8 ms (plus thread wake-up). One sample
-    # of the 40 may carry a stall of the machine (one CI run: 12.4 ms), not the proxy's.
-    assert min(added.at_least) >= 1.9
-    assert sorted(added)[-2] <= 8.0 + 2.0
-    assert max(added) <= 8.0 + 20.0
-    assert statistics.pstdev(added) > 0.8
+    # delay is the jitter's draw, uniform in 2..8 ms, plus what this machine's thread
+    # wake-ups add, which the fixed 5 ms beside it measures. (An idle virtual machine on
+    # a busy host woke 2-9 ms late at a wait's p99; a round trip through the proxy waits
+    # six times: 12 of 40 samples went past 10 ms, and the fixed 5 ms spread by 3 ms.)
+    # A draw plus a wake-up lies past 8 + x ms no more often than a wake-up past x
+    # alone, so the 80th percentile of the jittered stays within 8 ms plus the
+    # reference's 90th; a proxy that held messages longer than its draws goes past it.
+    late = [f - 5.0 for f in fixed]
+    q = statistics.quantiles
+    print(f"reference's wake-up cost: median {statistics.median(late):.2f}, "
+          f"p90 {q(late, n=10)[-1]:.2f} ms; jittered p20 {q(added, n=10)[1]:.2f}, "
+          f"p80 {q(added, n=10)[7]:.2f} ms")
+    assert min(added.at_least) >= 1.9  # never early
+    assert q(added, n=10)[7] <= 8.0 + max(0.0, q(late, n=10)[-1]) + 0.5
+    # and the jitter is there: a fifth of the draws lie below 3.2 ms, where a fixed
+    # delay of 5 ms never comes (wake-ups only add)
+    assert q(added, n=10)[1] <= 4.5 + max(0.0, statistics.median(late))
 
 
 def test_jitter_keeps_byte_order_and_completeness(echo_server: TcpServer) -> None:
@@ -223,13 +248,24 @@ def test_loss_is_a_stall_not_a_gap(echo_server: TcpServer) -> None:
         forward=Impairment(delay_ms=1.0, loss=0.5, stall_ms=20.0),
         seed=11,
     )
-    with proxy, _connect(proxy.port) as proxied, _connect(echo_server.port) as direct:
-        added = _added_delays_ms(proxied, direct, 24)
+    # what a stalled message should take: 21 ms as a fixed delay, side by side, with
+    # the same wake-ups (an idle VM on a busy host: a stalled median of 22.4 ms)
+    reference = Proxy(LOCALHOST, echo_server.port, forward=Impairment(delay_ms=21.0))
+    with proxy, reference, _connect(proxy.port) as proxied, \
+            _connect(reference.port) as steady, _connect(echo_server.port) as direct:
+        added, fixed = _added_beside([proxied, steady], direct, 24)
         stalls = proxy.stats().stalls_forward
-    slow = [a for a in added if a > 11.0]
-    assert 0 < len(slow) < len(added)
-    assert len(slow) == stalls
-    assert statistics.median(slow) == pytest.approx(21.0, abs=1.0)
+    assert 0 < stalls < len(added)
+    # every stalled message took at least 21 ms; a message not stalled (1 ms) that comes
+    # as late met a wake-up 20 ms late, seen here at most once in a run (a threshold
+    # halfway, 11 ms, was crossed by one: 16 ms)
+    assert stalls <= sum(a >= 20.5 for a in added.at_least) <= stalls + 1
+    slow = sorted(added)[-stalls:]
+    # a stalled message takes 21 ms and what the wake-ups add, as the reference does
+    late = [f - 21.0 for f in fixed]
+    upper = 21.0 + max(0.0, statistics.quantiles(late, n=4)[-1]) + 1.0
+    print(f"stalled median {statistics.median(slow):.2f} ms, bound 20.5..{upper:.2f}")
+    assert 20.5 <= statistics.median(slow) <= upper
 
 
 def test_bandwidth_limit_is_honoured() -> None:
