@@ -123,6 +123,7 @@ __all__ = [
     "is_loopback",
     "scene_update",
     "url_of",
+    "without_nulls",
 ]
 
 log = logging.getLogger(__name__)
@@ -212,22 +213,53 @@ _NUM: Final = {"type": "number"}
 _INT: Final = {"type": "integer"}
 _STR: Final = {"type": "string"}
 _BOOL: Final = {"type": "boolean"}
-_OPT_NUM: Final = {"type": ["number", "null"]}
-_OPT_STR: Final = {"type": ["string", "null"]}
-_OPT_BOOL: Final = {"type": ["boolean", "null"]}
+# Foxglove reads a JSON schema into its message definitions (for message paths, plots and
+# tables) and accepts a subset of JSON Schema only: one "type" per field (no ["number",
+# "null"]), arrays with typed "items" (no arrays of arrays), enumerations of integers as
+# "oneOf" of numeric "const"s; a channel whose schema is outside it is not read at all
+# (Lichtblick: "Failed to parse channel schema on /fleet/monitor"). So the schemas here
+# stay inside that subset, and what may be null is not sent: :func:`without_nulls`
+# drops those keys, and the schemas list them as optional (not "required").
+class _Optional(dict[str, Any]):
+    """A property :func:`_obj` leaves out of "required" (the view omits it when null)."""
 
 
-def _obj(props: Mapping[str, Any], required: Sequence[str] | None = None) -> dict[str, Any]:
-    return {"type": "object", "properties": dict(props),
-            "required": list(props if required is None else required)}
+def _opt(schema: Mapping[str, Any]) -> _Optional:
+    return _Optional(schema)
 
 
+def _obj(props: Mapping[str, Any]) -> dict[str, Any]:
+    return {"type": "object", "properties": {k: dict(v) for k, v in props.items()},
+            "required": [k for k, v in props.items() if not isinstance(v, _Optional)]}
+
+
+def _array(items: Mapping[str, Any], **bounds: int) -> dict[str, Any]:
+    return {"type": "array", "items": dict(items), **{f"{k}Items": v for k, v in bounds.items()}}
+
+
+def _enum_int(**names: int) -> dict[str, Any]:
+    return {"type": "integer", "oneOf": [{"title": k, "const": v} for k, v in names.items()]}
+
+
+def without_nulls(obj: Any) -> Any:
+    """``obj`` with every map's null values left out (recursively): the schemas here
+    cannot say "a number or null", so a null is sent as an absent key."""
+    if isinstance(obj, dict):
+        return {k: without_nulls(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, list):
+        return [without_nulls(v) for v in obj]
+    return obj
+
+
+_OPT_NUM: Final = _opt(_NUM)
+_OPT_STR: Final = _opt(_STR)
+_OPT_BOOL: Final = _opt(_BOOL)
 _TIME: Final = _obj({"sec": _INT, "nsec": _INT})
 _XYZ: Final = _obj({"x": _NUM, "y": _NUM, "z": _NUM})
 _POSE: Final = _obj({"position": _XYZ, "orientation": _obj(
     {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM})})
 _RGBA: Final = _obj({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM})
-_NONE: Final = {"type": "array", "maxItems": 0}  # primitives this view never sends
+_NONE: Final = _array({"type": "object"}, max=0)  # primitives this view never sends
 
 # The part of foxglove.SceneUpdate this view sends (the official schema has more
 # primitives, arrows to models: here always empty arrays).
@@ -235,69 +267,72 @@ _SCENE_SCHEMA: Final = {
     "title": "foxglove.SceneUpdate",
     "description": "The room, fence, robots, formation targets and links (fleet.ops.live_view)",
     **_obj({
-        "deletions": {"type": "array", "items": _obj({"timestamp": _TIME, "type": _INT,
-                                                      "id": _STR})},
-        "entities": {"type": "array", "items": _obj({
+        "deletions": _array(_obj({"timestamp": _TIME,
+                                  "type": _enum_int(MATCHING_ID=0, ALL=1), "id": _STR})),
+        "entities": _array(_obj({
             "timestamp": _TIME,
             "frame_id": _STR,
             "id": _STR,
             "lifetime": _TIME,
             "frame_locked": _BOOL,
-            "metadata": {"type": "array", "items": _obj({"key": _STR, "value": _STR})},
+            "metadata": _array(_obj({"key": _STR, "value": _STR})),
             "arrows": _NONE,
             "cubes": _NONE,
             "spheres": _NONE,
-            "cylinders": {"type": "array", "items": _obj({
+            "cylinders": _array(_obj({
                 "pose": _POSE, "size": _XYZ, "bottom_scale": _NUM, "top_scale": _NUM,
-                "color": _RGBA})},
-            "lines": {"type": "array", "items": _obj({
-                "type": {"enum": [0, 1, 2]},  # LINE_STRIP, LINE_LOOP, LINE_LIST
+                "color": _RGBA})),
+            "lines": _array(_obj({
+                "type": _enum_int(LINE_STRIP=0, LINE_LOOP=1, LINE_LIST=2),
                 "pose": _POSE, "thickness": _NUM, "scale_invariant": _BOOL,
-                "points": {"type": "array", "items": _XYZ}, "color": _RGBA,
-                "colors": {"type": "array", "items": _RGBA},
-                "indices": {"type": "array", "items": _INT}})},
+                "points": _array(_XYZ), "color": _RGBA, "colors": _array(_RGBA),
+                "indices": _array(_INT)})),
             "triangles": _NONE,
-            "texts": {"type": "array", "items": _obj({
+            "texts": _array(_obj({
                 "pose": _POSE, "billboard": _BOOL, "font_size": _NUM,
-                "scale_invariant": _BOOL, "color": _RGBA, "text": _STR})},
+                "scale_invariant": _BOOL, "color": _RGBA, "text": _STR})),
             "models": _NONE,
-        })},
+        })),
     }),
 }
 
+_COLOUR: Final = {"type": "string", "enum": ["green", "yellow", "red", "unknown"]}
 _LINK: Final = _obj({
     "from": _STR, "to": _STR, "configured_s": _NUM, "tau_ms": _OPT_NUM, "age_ms": _OPT_NUM,
     "delay_ms": _OPT_NUM, "share": _OPT_NUM, "uniform_share": _OPT_NUM,
-    "colour_share": _OPT_NUM, "colour": {"enum": ["green", "yellow", "red", "unknown"]},
+    "colour_share": _OPT_NUM, "colour": _COLOUR,
 })
-_PAIR_OR_NULL: Final = {"type": ["array", "null"], "items": _NUM, "minItems": 2, "maxItems": 2}
+_PAIR: Final = _opt(_array(_NUM, min=2, max=2))
 _ROBOT: Final = _obj({
-    "pos": _PAIR_OR_NULL, "vel": _PAIR_OR_NULL,
-    "state": {"enum": ["driving", "hold", "silent", "stale"]},
-    "reason": _STR, "safety_stops": {"type": ["integer", "null"]},
-    "arming": {"type": ["object", "null"]},
+    "pos": _PAIR, "vel": _PAIR,
+    "state": {"type": "string", "enum": ["driving", "hold", "silent", "stale"]},
+    "reason": _STR, "why": _OPT_STR, "drove": _OPT_BOOL, "safety_stops": _opt(_INT),
+    "arming": _opt({"type": "object"}),
     "jitter_p99_ms": _OPT_NUM, "processing_p99_ms": _OPT_NUM,
     "diag_age_s": _OPT_NUM, "pose_age_s": _OPT_NUM,
 })
 _MONITOR_SCHEMA: Final = {
     "title": "omnifleet.MonitorSnapshot",
     "description": "fleet monitor's snapshot once a second (fleet.ops.monitor.FleetMonitor"
-    ".snapshot): the verdict on the measured delays, every link's tau, age at use, delay "
-    "and share of the margin, the formation error, every robot's safety state",
+    ".snapshot, its null values left out): the verdict on the measured delays, every "
+    "link's tau, age at use, delay and share of the margin, the formation error, every "
+    "robot's safety state",
     **_obj({
         "fleet": _STR, "prefix": _STR, "t_ns": _INT, "uptime_s": _NUM,
+        # a map by robot id: Foxglove reads its values by path (robots.r1.state)
         "robots": {"type": "object", "additionalProperties": _ROBOT},
-        "links": {"type": "array", "items": _LINK},
+        "links": _array(_LINK),
         "formation": _obj({"error_m": _OPT_NUM, "velocity_spread_mps": _OPT_NUM,
-                           "missing": {"type": "array", "items": _STR}}),
+                           "missing": _array(_STR)}),
         "verdict": _obj({
             "stable": _OPT_BOOL, "delay_input": _STR, "plant": _STR,
             "delay_scale_margin": _OPT_NUM, "share": _OPT_NUM, "exact_tau_max": _OPT_NUM,
             "rightmost_real": _OPT_NUM, "colour": _STR,
-            "unmeasured": {"type": "array", "items": _STR}, "reason": _STR,
-            "age_s": _OPT_NUM, "verdicts": _INT}),
-        "silent": {"type": "array", "items": _STR},
-        "unmeasured": {"type": "array", "items": _STR},
+            "unmeasured": _array(_STR), "reason": _STR,
+            "age_s": _OPT_NUM, "verdicts": _INT,
+            "judged": _opt(_array(_obj({"from": _STR, "to": _STR, "age_ms": _NUM})))}),
+        "silent": _array(_STR),
+        "unmeasured": _array(_STR),
         "drops": {"type": "object", "additionalProperties": _INT},
     }),
 }
@@ -691,7 +726,7 @@ class LiveView:
         snap = self.monitor.snapshot()
         self._snapshot = snap
         if self._wanted(MONITOR_TOPIC):
-            self._log(MONITOR_TOPIC, snap, time.time_ns())
+            self._log(MONITOR_TOPIC, without_nulls(snap), time.time_ns())
 
     def _run(self) -> None:
         period = self.period_s

@@ -139,7 +139,11 @@ SCHEMAS: Final[dict[str, dict[str, Any]]] = {
     },
     "omnifleet.Any": {
         "title": "omnifleet.Any",
-        "description": "Anything else published under the fleet prefix, as decoded",
+        "description": "Anything else published under the fleet prefix, as decoded (a "
+        "payload that is not a map as {\"value\": payload})",
+        # an object, for Foxglove: it reads no channel whose schema has no "type" (the
+        # message's fields are then read by path, not from this schema)
+        "type": "object",
     },
     "omnifleet.Liveliness": {
         "title": "omnifleet.Liveliness",

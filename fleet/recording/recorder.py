@@ -393,7 +393,9 @@ class Recorder:
                 seq = s
         sink.write(info.raw_id, rx, pub, seq, payload)
         if obj is not _UNDECODED and obj is not None:
-            sink.write(info.json_id, rx, pub, seq, json_bytes(obj))
+            # a JSON channel's message is an object, for Foxglove (omnifleet.Any)
+            body = obj if isinstance(obj, dict) else {"value": obj}
+            sink.write(info.json_id, rx, pub, seq, json_bytes(body))
             self.stats.written += 1
             if info.kind in ("state", "pose") and isinstance(obj, dict):
                 self._note_position(info.robot, obj, pub)

@@ -341,7 +341,7 @@ def test_live_view_serves_a_fleet(official_schemas: dict[str, dict[str, Any]] | 
 
         def judged() -> bool:  # a snapshot with r3's hold and the verdict on the delays
             return any(m.json()["robots"]["r3"]["state"] == "hold"
-                       and m.json()["verdict"]["stable"] is not None
+                       and m.json()["verdict"].get("stable") is not None
                        for m in a.messages(MONITOR_TOPIC))
 
         # 10 Hz poses, diags once a second, for 2.5 s and until the monitor has judged
@@ -391,7 +391,7 @@ def test_live_view_serves_a_fleet(official_schemas: dict[str, dict[str, Any]] | 
     assert "hold: clock_sync" in ents["robot/r3"]["texts"][0]["text"]
     assert ents["robot/r1"]["cylinders"][0]["color"] == GREEN
     snap = [m.json() for m in a.messages(MONITOR_TOPIC)
-            if m.json()["verdict"]["stable"] is not None][-1]
+            if m.json()["verdict"].get("stable") is not None][-1]
     colours = {(lk["from"], lk["to"]): lk["colour"] for lk in snap["links"]}
     rgba = {"yellow": YELLOW, "green": GREEN}
     for (src, dst), colour in colours.items():
