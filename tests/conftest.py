@@ -48,7 +48,8 @@ COMPUTE_ONLY = frozenset({
     "firmware_iface/test_framing.py",
     "net/test_messages.py",
     "ops/test_launch_plan.py",
-    "recording/test_mcap_read.py", "recording/test_replay_check.py",
+    "recording/test_foxglove_schema_subset.py", "recording/test_mcap_read.py",
+    "recording/test_replay_check.py",
     "report/test_plotting.py",
     "security/test_acl.py", "security/test_certs.py", "security/test_hostile_names.py",
     "security/test_security_cli.py", "security/test_zenoh_config.py",
@@ -82,6 +83,9 @@ TIMING = (
     "runtime/test_agent.py::test_run_together_keeps",
     "runtime/test_agent.py::test_a_missed_deadline",
     "runtime/test_gc_pauses.py", "runtime/test_realtime.py",
+    # a proxy's added delay, to a few ms (beside a package build: 17.4 ms where 2-8 come)
+    "sim_hw/test_netem.py::test_jitter_bounds_on_the_wire",
+    "sim_hw/test_netem.py::test_loss_is_a_stall_not_a_gap",
 )
 _NICE = 10
 
