@@ -123,6 +123,7 @@ __all__ = [
     "is_loopback",
     "scene_update",
     "url_of",
+    "view_snapshot",
     "without_nulls",
 ]
 
@@ -241,6 +242,15 @@ def _enum_int(**names: int) -> dict[str, Any]:
     return {"type": "integer", "oneOf": [{"title": k, "const": v} for k, v in names.items()]}
 
 
+def view_snapshot(snap: Mapping[str, Any]) -> dict[str, Any]:
+    """The monitor's snapshot as the view sends it: without its nulls, and with
+    ``robot_rows``, the ``robots`` map as a list of rows that carry their ``id`` (a
+    Foxglove table shows a row per element of a list, a map as one row of objects)."""
+    out: dict[str, Any] = without_nulls(dict(snap))
+    out["robot_rows"] = [{"id": rid, **row} for rid, row in out.get("robots", {}).items()]
+    return out
+
+
 def without_nulls(obj: Any) -> Any:
     """``obj`` with every map's null values left out (recursively): the schemas here
     cannot say "a number or null", so a null is sent as an absent key."""
@@ -321,6 +331,8 @@ _MONITOR_SCHEMA: Final = {
         "fleet": _STR, "prefix": _STR, "t_ns": _INT, "uptime_s": _NUM,
         # a map by robot id: Foxglove reads its values by path (robots.r1.state)
         "robots": {"type": "object", "additionalProperties": _ROBOT},
+        "robot_rows": _array({**_ROBOT, "properties": {"id": _STR, **_ROBOT["properties"]},
+                              "required": ["id", *_ROBOT["required"]]}),
         "links": _array(_LINK),
         "formation": _obj({"error_m": _OPT_NUM, "velocity_spread_mps": _OPT_NUM,
                            "missing": _array(_STR)}),
@@ -726,7 +738,7 @@ class LiveView:
         snap = self.monitor.snapshot()
         self._snapshot = snap
         if self._wanted(MONITOR_TOPIC):
-            self._log(MONITOR_TOPIC, without_nulls(snap), time.time_ns())
+            self._log(MONITOR_TOPIC, view_snapshot(snap), time.time_ns())
 
     def _run(self) -> None:
         period = self.period_s

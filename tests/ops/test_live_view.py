@@ -415,6 +415,10 @@ def test_live_view_serves_a_fleet(official_schemas: dict[str, dict[str, Any]] | 
     for lk in snap["links"]:
         assert lk["age_ms"] == pytest.approx(lk["configured_s"] * 1e3 + 10.0)
     assert snap["robots"]["r3"]["reason"] == "clock_sync"
+    # the same robots as rows, for the layout's table (a row per list element)
+    rows = {r["id"]: r for r in snap["robot_rows"]}
+    assert list(rows) == list(cfg.robot_ids)
+    assert rows["r3"]["state"] == "hold" and rows["r3"]["reason"] == "clock_sync"
     diag = a.messages(f"{prefix}/r3/diag")[-1].json()
     assert diag["safety"]["reason"] == "clock_sync"
 
