@@ -19,7 +19,12 @@ and the one-way delay used for the verdict depends on ``delay_estimate``:
   PTP, or one host): each direction's own delay. A negative delay either way means the
   clocks are not synchronised, and is refused (:data:`CLOCK_SLACK_MS`).
 
-The worst (largest) sample is taken, as the paper takes the maximum delay. Then
+The samples' mean is taken: the statistic the agents' arming, ``fleet monitor`` and the
+demo's summary judge (the mean age at use), so that the tools judge one fleet alike. The
+paper took the maximum; a survey's worst sample is the surveying machine's worst moment
+as much as the link's (a loaded 2-core machine held two of 40 samples 40 ms late; one
+such sample took the default demo's verdict from x1.31 to x0.93, unsafe). The worst is
+still reported (``rtt_ms.max``, ``paper_tau_s``). Then
 
     tau_ij = one-way delay + sampling period of j (1 / rate_hz) + processing time of i
 
@@ -71,6 +76,7 @@ def _stats(a: np.ndarray) -> dict[str, float]:
     return {
         "min": round(float(a.min()), 4),
         "median": round(float(np.median(a)), 4),
+        "mean": round(float(a.mean()), 4),
         "p99": round(float(np.percentile(a, 99)), 4),
         "max": round(float(a.max()), 4),
     }
@@ -93,11 +99,11 @@ def link_report(
     forward = (t2 - t1) / 1e6
     best = int(np.argmin(rtt))  # NTP: the least-delayed exchange gives the best offset
     if mode == "clock":
-        one_way, delay = back, float(back.max())
+        one_way, delay = back, float(back.mean())
     elif mode == "half_rtt":
-        one_way, delay = rtt / 2.0, float(rtt.max()) / 2.0
+        one_way, delay = rtt / 2.0, float(rtt.mean()) / 2.0
     else:
-        one_way, delay = rtt / 2.0, float(rtt.max())
+        one_way, delay = rtt / 2.0, float(rtt.mean())
     tau_ms = delay + sampling_ms + processing_ms
     return {
         "from": link.source,

@@ -504,6 +504,10 @@ class FleetMonitor:
             "reason": v.reason,
             "age_s": None if v.computed_mono is None else round(now - v.computed_mono, 3),
             "verdicts": self.verdicts,
+            # the ages this verdict judged: the links' ages above are newer by up to a
+            # second, and an age that moved less than REJUDGE_S is not judged again
+            "judged": [{"from": a, "to": b, "age_ms": round(t * 1e3, 3)}
+                       for (a, b), t in sorted(v.for_tau_s.items())],
         }
         return {
             "fleet": self.cfg.fleet.name,

@@ -275,7 +275,7 @@ def render_ping(r: dict[str, Any], out: Console, source: str) -> None:
     mode = r["delay_estimate"]
     out.print(f"delay estimate [bold]{mode}[/]: {_ESTIMATE_NOTE[mode]}")
     out.print(
-        "one-way: the worst sample; sampling: the sender's period; step: the receiver's "
+        "one-way: the samples' mean; sampling: the sender's period; step: the receiver's "
         "step time (p99); paper: max ping + processing, as the paper did"
     )
     for w in r.get("warnings", []):

@@ -166,8 +166,8 @@ def test_symmetric_links_measured_within_a_millisecond(delay_ms: float, path_ms:
             assert row["one_way_stats_ms"]["median"] >= delay_ms, row  # never early
             assert abs(row["offset_ms"]) < 1.0, row  # one host, one clock
             assert row["sampling_ms"] == 20.0 and row["processing_ms"] == PROCESSING_MS
-            want = {"rtt": row["rtt_ms"]["max"], "half_rtt": row["rtt_ms"]["max"] / 2,
-                    "clock": row["one_way_stats_ms"]["max"]}[mode]
+            want = {"rtt": row["rtt_ms"]["mean"], "half_rtt": row["rtt_ms"]["mean"] / 2,
+                    "clock": row["one_way_stats_ms"]["mean"]}[mode]
             assert row["one_way_ms"] == pytest.approx(want, abs=1e-3)
             assert row["tau_s"] == pytest.approx((want + 20.0 + PROCESSING_MS) / 1e3, abs=1e-5)
             assert row["paper_tau_s"] == pytest.approx(
@@ -215,7 +215,8 @@ def test_jitter_is_bracketed_by_max_and_p99() -> None:
     assert np.count_nonzero(back <= 25.0 + 1.5) >= 0.9 * len(back), back
     assert ow["min"] < 19.0 and np.percentile(back, 90) > 21.0, back
     assert ow["p99"] <= ow["max"] == pytest.approx(back.max(), abs=1e-3), ow
-    assert row["one_way_ms"] == ow["max"]  # the verdict takes the worst sample
+    # the verdict takes the samples' mean, the statistic of the ages the arming judges
+    assert row["one_way_ms"] == pytest.approx(back.mean(), abs=1e-3) == ow["mean"]
 
 
 @pytest.mark.parametrize("offset_s", [2.0, -2.0])

@@ -197,6 +197,9 @@ def test_monitor_computes_shares_and_the_verdict(fleet4: _Fleet) -> None:
     assert snap["verdict"]["stable"] is True
     assert snap["verdict"]["delay_scale_margin"] == pytest.approx(margin / 0.5, rel=1e-3)
     assert all(lk["colour"] == "green" for lk in snap["links"])
+    # the ages that verdict judged, every link's, as the links show them now
+    judged = {(j["from"], j["to"]): j["age_ms"] for j in snap["verdict"]["judged"]}
+    assert judged == {(lk["from"], lk["to"]): lk["age_ms"] for lk in snap["links"]}
 
     # x1.5: over the margin (1.309 / 1.5 = 0.87), the fleet's share 1.15: every link red.
     fleet4.until(lambda s: _tau(s, "r4", "r1") == pytest.approx(123.0),

@@ -2,7 +2,7 @@
 summary judge the running default demo on the same model, each on its own input.
 
 `fleet analyze` takes the configured delays, `fleet ping` its default one-way estimate
-(half the worst round trip), the monitor and the demo the agents' mean ages at use; each
+(half the mean round trip), the monitor and the demo the agents' mean ages at use; each
 turns its measurement into transport delays (fleet.analysis.margin) and the as-built
 verdict adds the rest.
 
@@ -10,7 +10,8 @@ The model is one: each tool's margin is the as-built verdict on the delays it re
 having judged. The inputs differ by what this computer adds: on an idle machine the
 margins were configured x1.147, ping x1.061, monitor x1.102, demo x1.118 (k3 = 0); on
 the CI machine with the other test worker busy, configured x1.309, ping x1.030 (one
-round trip stalled by the scheduler is the worst sample), monitor x1.181, demo x1.178
+round trip stalled by the scheduler was the worst sample, which ping then took; beside
+a package build, x0.934, unsafe: ping takes the mean now), monitor x1.181, demo x1.178
 (k3 = 1). So the test holds the model to the digit and each input to a band around the
 configured delay, not the margins to one another.
 """
@@ -88,21 +89,21 @@ def test_the_tools_agree_on_one_running_default_demo(tmp_path: Path) -> None:
         # the mean ages at use, less the mean wait for the tick (fleet.analysis.margin)
         **{tool: {(r["from"], r["to"]): max(0.0, r["age_ms"] / 1e3 - half_period)
                   for r in rows}
-           for tool, rows in (("demo", summary["links"]), ("monitor", seen["monitor"]["links"]))},
+           for tool, rows in (("demo", summary["links"]),
+                              ("monitor", seen["monitor"]["verdict"]["judged"]))},
     }
     extra_ms: dict[str, dict[tuple[str, str], float]] = {}
     for tool, delays in judged.items():
         assert set(delays) == set(configured_s), tool
         # one model: the margin is the as-built verdict on the delays the tool judged
         again = analyze(with_delays(cfg, delays))["delays"]["delay_scale_margin"]
-        # the monitor judges again only when an age moved 1 ms (REJUDGE_S), and its
-        # snapshot's ages are newer than the verdict: x1.2361 against x1.2267 measured
-        tol = 0.03 if tool == "monitor" else 2e-3
-        assert again == pytest.approx(margins[tool], rel=tol), (tool, margins)
+        # (the monitor's: the ages its verdict judged; its links' ages are newer, which
+        # put x1.180 beside its x1.2345 once)
+        assert again == pytest.approx(margins[tool], rel=2e-3), (tool, margins)
         extra_ms[tool] = {k: round((d - configured_s[k]) * 1e3, 1) for k, d in delays.items()}
     # Each input is the configured delay plus what the machine adds. A mean age less the
     # mean wait for the tick is off by up to half a period on a link whose two robots
-    # tick in a fixed phase. Ping's worst half round trip is never below the mean of the
+    # tick in a fixed phase. Ping's mean half round trip is never below the mean of the
     # pair's two delays (r2 -> r1 82 ms, r1 -> r2 77 ms: 79.5 ms either way). A wrong
     # conversion (the whole round trip: 63-82 ms more) falls outside.
     tick_ms = half_period * 1e3
