@@ -2,7 +2,7 @@
 elected agent (fleet.runtime.arming).
 
     python tools/bench/bench_arming.py [--robots 4,16,32] [--rate 50] [--window 60]
-        [--settle 30] [--arming strict|warn|off] [--json OUT]
+        [--settle 30] [--arming strict|warn|off] [--per-process K] [--json OUT]
     python tools/bench/bench_arming.py --quick        # 4 robots, a 20 s window
 
 Per fleet size N: one ``fleet emulate`` process and N agent workers
@@ -10,6 +10,11 @@ Per fleet size N: one ``fleet emulate`` process and N agent workers
 bench_survey.py) on loopback Zenoh, a ring of links both ways (2N directed links, no
 netem), control at ``--rate``, ``[safety] arming = "strict"`` (the default). The agents
 start in formation, so once the verdict lets them they drive but hardly move.
+``--per-process K`` (K > 1): the agents K to a process instead, on one Zenoh session and
+one loop thread (tools/bench/_agentbench_multi.py ``--shared-session --one-thread``, the
+layout a host of 32 emulated robots needs: one process per agent does not start on two
+cores); the rows are then of processes (the elected's holds r1 to rK), and the per-agent
+figures are a process's divided by K.
 
 Measured, over a window of ``--window`` s that opens once every agent has published a
 diag and ``--settle`` s have passed:
@@ -42,7 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import _agentbench_common as c
-from bench_agent_jitter import START_BUDGET_S, _spawn_chain
+from bench_agent_jitter import START_BUDGET_S, _spawn_chain, _spawn_groups
 
 
 def _children(pid: int) -> list[int]:
@@ -63,8 +68,8 @@ def _margins(observer: c.DiagObserver) -> dict[str, dict[str, Any]]:
     return {r: d.get("margin", {}) for r, d in observer.snapshot().items()}
 
 
-def run(n: int, rate: float, window_s: float, settle_s: float, arming: str = "strict"
-        ) -> dict[str, Any]:
+def run(n: int, rate: float, window_s: float, settle_s: float, arming: str = "strict",
+        per_process: int = 1) -> dict[str, Any]:
     from fleet.config import load_config
 
     workdir = c.make_workdir(f"armingbench-{n}-")
@@ -77,13 +82,19 @@ def run(n: int, rate: float, window_s: float, settle_s: float, arming: str = "st
     observer: c.DiagObserver | None = None
     lifetime = START_BUDGET_S + settle_s + window_s + 600.0
     out: dict[str, Any] = {"robots": n, "links": len(cfg.directed_links()), "rate_hz": rate,
-                           "arming": arming}
+                           "arming": arming, "agents_per_process": per_process}
     try:
         devices = c.start_emulator(group, cfg_path, lifetime + 60.0)
-        procs, ports, _ = _spawn_chain(
-            group, n, lambda i, port: c.agent_argv(cfg_path, ids[i], devices, port, lifetime),
-            60.0,
-        )
+        if per_process == 1:
+            procs, ports, _ = _spawn_chain(
+                group, n, lambda i, port: c.agent_argv(cfg_path, ids[i], devices, port,
+                                                       lifetime),
+                60.0,
+            )
+        else:
+            procs, ports = _spawn_groups(group, cfg_path, ids, devices, per_process, lifetime,
+                                         60.0 + 10.0 * per_process, shared=True,
+                                         extra=("--one-thread",))
         observer = c.DiagObserver(f"fleet/{name}", [c.endpoint(p) for p in ports])
         if not observer.wait(lambda s: all(r in s for r in ids), 60.0):
             raise RuntimeError("not every agent published a diag in 60 s")
@@ -113,7 +124,7 @@ def run(n: int, rate: float, window_s: float, settle_s: float, arming: str = "st
         margins = _margins(observer)
         verdicts1 = margins.get("r1", {}).get("verdicts") or 0
         cores = {k: (tree1[k] - tree0[k]) / wall for k in tree0}
-        others = [cores[f"w{i + 1}"] for i in range(2, n) if f"w{i + 1}" in by_name]
+        others = [cores[f"w{i + 1}"] for i in range(2, len(procs)) if f"w{i + 1}" in by_name]
         ages = [m.get("verdict_age_s") for r, m in margins.items() if r != "r1"]
         snap = observer.snapshot()
         out.update({
@@ -143,8 +154,11 @@ def run(n: int, rate: float, window_s: float, settle_s: float, arming: str = "st
 
 
 def _print(rows: list[dict[str, Any]]) -> None:
-    head = ("robots", "first verdict s", "measured s", "elected cores", "standby", "others mean",
-            "others max", "machine", "load", "verdicts", "period s", "age max s", "driving")
+    grouped = any(r["agents_per_process"] > 1 for r in rows)
+    # grouped, the rows are processes: the elected's (r1..rK), the next one, the rest
+    head = ("robots", "first verdict s", "measured s", "elected cores",
+            "2nd process" if grouped else "standby", "others mean", "others max", "machine",
+            "load", "verdicts", "period s", "age max s", "driving")
     print(" | ".join(head))
     for r in rows:
         print(" | ".join(str(x) for x in (
@@ -166,6 +180,8 @@ def main() -> int:
                     help="from the first diags to the window, s (default 30)")
     ap.add_argument("--arming", choices=["strict", "warn", "off"], default="strict",
                     help="[safety] arming of the fleet (default strict; off: the baseline)")
+    ap.add_argument("--per-process", type=int, default=1, metavar="K",
+                    help="agents per process (default 1; K > 1: one session, one loop thread)")
     ap.add_argument("--quick", action="store_true", help="4 robots, a 20 s window")
     ap.add_argument("--json", metavar="OUT", help="also write the rows as JSON")
     args = ap.parse_args()
@@ -174,7 +190,8 @@ def main() -> int:
     window = 20.0 if args.quick else args.window
     rows = []
     for n in sizes:
-        rows.append(run(n, args.rate, window, 15.0 if args.quick else args.settle, args.arming))
+        rows.append(run(n, args.rate, window, 15.0 if args.quick else args.settle, args.arming,
+                        max(1, args.per_process)))
         c.log(json.dumps(rows[-1]))
     _print(rows)
     if args.json:
