@@ -190,8 +190,19 @@ def test_asymmetric_pair_clock_mode_sees_each_direction(path: PathLatency) -> No
     assert 10.0 <= clock[("r1", "r2")]["forward_ms"]["min"] < 10.0 + path.forward_ms + 1
     half = ping_report(cfg, answers, "half_rtt")
     assert half["delay_estimate"] == "half_rtt"
+    way_ms = {("r2", "r1"): 10.0, ("r1", "r2"): 40.0}  # the reply's way; the query's the other
     for row in half["links"]:
-        assert 25.0 <= row["one_way_stats_ms"]["min"] < 25.0 + top, row
+        # half the round trip of one exchange is the mean of its two ways, which clock
+        # mode measured on the same exchanges: beyond the path's own latency, what this
+        # machine added to both at that moment (their medians' excess; a quiet VM on a
+        # busy host once held all ten exchanges 2.9 ms late, past the path measured at
+        # the module's start)
+        same = clock[(row["from"], row["to"])]
+        back = way_ms[(row["from"], row["to"])]
+        late = ((same["one_way_stats_ms"]["median"] - back)
+                + (same["forward_ms"]["median"] - (50.0 - back))) / 2.0
+        assert 25.0 <= row["one_way_stats_ms"]["min"] < 25.0 + max(top, late + 1.0), (
+            row, late)
         assert row["forward_ms"] is None
         # NTP reads the asymmetry as a clock offset of half of it (15 ms)
         assert abs(abs(row["offset_ms"]) - 15.0) < 1.0, row
