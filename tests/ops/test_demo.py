@@ -135,6 +135,22 @@ def _assert_cleaned_up(run_dir: Path) -> None:
         assert not _listening(endpoint), f"{endpoint} still listening"
 
 
+def assert_link_latencies(links: list[dict[str, Any]], slack_ms: float) -> None:
+    """Every link of the physical experiment's summary has its configured delay (r1 <->
+    r2 the mean of its two, 79.5 ms), never early by more than 0.5 ms and late by less
+    than ``slack_ms`` beyond what this machine added to every link at once, measured on
+    the links themselves: their median excess over their delays."""
+    def want_ms(link: dict[str, Any]) -> float:
+        pair = {link["from"], link["to"]}
+        return 79.5 if pair == {"r1", "r2"} else float(link["delay_s"]) * 1e3
+
+    assert all(link["latency_ms"] is not None for link in links), links
+    common = max(0.0, float(np.median([link["latency_ms"] - want_ms(link) for link in links])))
+    for link in links:
+        want = want_ms(link)
+        assert want - 0.5 <= link["latency_ms"] < want + common + slack_ms, (link, common)
+
+
 def _quiet() -> Console:
     return Console(file=StringIO(), width=120)
 
@@ -168,18 +184,10 @@ def test_fleet_demo_default_converges_and_measures_its_links(
     # 2 ms allowed for a busy machine. A bypass (a direct or relayed connection) would
     # show ~0.3 ms in all. r1 <-> r2 is the one pair whose two directions differ (77 and
     # 82 ms): NTP-style offsets cannot see that asymmetry, so both read the mean. Beyond
-    # the 2 ms, what this machine's wake-ups add to every link at once, measured on the
-    # links themselves (their median excess; a quiet VM on a busy host: 81.85 for 79.5)
-    def want_ms(link: dict[str, Any]) -> float:
-        pair = {link["from"], link["to"]}
-        return 79.5 if pair == {"r1", "r2"} else float(link["delay_s"]) * 1e3
-
-    assert all(link["latency_ms"] is not None for link in summary["links"]), summary["links"]
-    common = max(0.0, float(np.median([link["latency_ms"] - want_ms(link)
-                                       for link in summary["links"]])))
+    # the 2 ms, what this machine's wake-ups add to every link at once (a quiet VM on a
+    # busy host: 81.85 for 79.5)
+    assert_link_latencies(summary["links"], 2.0)
     for link in summary["links"]:
-        want = want_ms(link)
-        assert want - 0.5 <= link["latency_ms"] < want + common + 2.0, (link, common)
         # the age at use adds up to one control period (20 ms) and the estimate's age
         assert link["latency_ms"] <= link["age_ms"] < link["latency_ms"] + 25.0, link
     # The verdict on the ages the controllers saw (each less half a period: the transport

@@ -29,7 +29,6 @@ from io import StringIO
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 import zenoh
 from rich.console import Console
@@ -40,6 +39,10 @@ from fleet.net.bus import Bus, zenoh_config
 from fleet.net.messages import encode_state, pose_key, state_key
 from fleet.ops.demo import run_demo
 from fleet.ops.launch import LocalFleet
+
+# the link-latency check the open demo's test makes (tests/ops/test_demo.py)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "ops"))
+from test_demo import assert_link_latencies
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO_S = 15.0
@@ -197,20 +200,9 @@ def test_secure_demo_converges_and_keeps_strangers_and_impostors_out(
     assert summary["velocity_spread_mps"] < 0.02
     for robot in summary["per_robot"].values():
         assert robot["exit_code"] == 0 and robot["state"] == "driving"
-    # every link still has its configured delay: the TLS sessions run through the proxies.
-    # Beyond it, what this machine's wake-ups add to every link at once, measured on the
-    # links themselves (their median excess; a quiet VM on a busy host: one link 4.4 ms
-    # over its 79.5 ms)
-    def want_ms(link: dict[str, Any]) -> float:
-        pair = {link["from"], link["to"]}
-        return 79.5 if pair == {"r1", "r2"} else float(link["delay_s"]) * 1e3
-
-    assert all(link["latency_ms"] is not None for link in summary["links"]), summary["links"]
-    common = max(0.0, float(np.median([link["latency_ms"] - want_ms(link)
-                                       for link in summary["links"]])))
-    for link in summary["links"]:
-        want = want_ms(link)
-        assert want - 0.5 <= link["latency_ms"] < want + common + 3.0, (link, common)
+    # every link still has its configured delay: the TLS sessions run through the proxies
+    # (a quiet VM on a busy host: one link 4.4 ms over its 79.5 ms, as every link was)
+    assert_link_latencies(summary["links"], 3.0)
     assert summary["recording"]["messages"] > 1000  # the recorder, over TLS as "ops"
     # nobody without this run's credentials connected or heard a thing
     for label in ("no certificate", "other CA", "plain tcp"):
