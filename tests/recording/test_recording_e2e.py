@@ -45,6 +45,22 @@ def demo_run(physical_demo: tuple[Path, dict[str, Any]]) -> tuple[Path, dict[str
     return run_dir, summary
 
 
+def _interrupt(proc: subprocess.Popen[str], what: str, timeout_s: float = 30.0) -> str:
+    """Ctrl-C to ``proc`` and its stderr once it ended. One that does not end in
+    ``timeout_s`` fails the test with every thread's stack (the CLI prints them on
+    SIGUSR1): where it waits is the cause to find, not a timeout to widen."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.communicate(timeout=timeout_s)[1]
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        proc.kill()
+        err = proc.communicate()[1]
+        raise AssertionError(f"{what} did not stop in {timeout_s:g} s after Ctrl-C; its "
+                             f"stacks and the end of its stderr:\n{err[-8000:]}") from None
+
+
 def _read(path: Path) -> tuple[Any, list[tuple[Any, Any, Any]]]:
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
@@ -248,8 +264,7 @@ def test_a_replayed_recording_recorded_again_is_the_same_bytes(
         stats = json.loads(play.stdout)
         time.sleep(1.0)
     finally:
-        rec.send_signal(signal.SIGINT)
-        _, rec_err = rec.communicate(timeout=30)
+        rec_err = _interrupt(rec, "fleet record")
     assert rec.returncode == 0, rec_err
     print(play.stderr.strip(), "|", rec_err.strip())
     (_, _), original = _read(run_dir / "run.mcap")
@@ -304,8 +319,7 @@ def test_fleet_monitor_watches_a_replay_as_if_live(
             capture_output=True, text=True, timeout=90,
         )
     finally:
-        play.send_signal(signal.SIGINT)
-        _, play_err = play.communicate(timeout=30)
+        play_err = _interrupt(play, "fleet replay --loop")
     assert mon.returncode in (0, 3), mon.stderr
     snap = json.loads(mon.stdout)
     assert set(snap["robots"]) == {"r1", "r2", "r3", "r4"}
