@@ -258,12 +258,12 @@ def test_delays_above_the_margin_do_not_converge_and_stay_inside(tmp_path: Path)
     converge, and the safety layer keeps every robot inside the fenced room and apart."""
     from fleet.analysis.analyze import analyze, configured_delays_stable
 
-    starts = {"s1": "2.7, 3.4", "s2": "1.3, 3.3", "s3": "1.3, 1.9", "s4": "2.7, 2.0"}
+    starts = {"s1": "2.65, 3.35", "s2": "1.35, 3.25", "s3": "1.35, 1.95", "s4": "2.65, 2.05"}
     # A 1 s stale limit: at 0.40 s a State is 0.42 s old when used, and with the default
     # 0.5 s any hiccup of 80 ms holds a robot (one CI run: the fleet never swung out to
     # the fence in 20 s); the test is about the margin and the fence, not staleness.
     # arming off: strict arming (the default) would hold this fleet still
-    room = 'room = [[1.0, 1.6], [3.0, 3.7]]\nneighbour_stale_s = 1.0\narming = "off"'
+    room = 'room = [[1.05, 1.65], [2.95, 3.65]]\nneighbour_stale_s = 1.0\narming = "off"'
     # The paper's law (k3 = 0): the default velocity damping k3 = 1 makes the same fleet
     # swing so much less that in 20 s it no longer reaches the fence this test is about.
     text = _ring4("too-slow", 0.40, room, starts).replace("k2 = 1.4", "k2 = 1.4\nk3 = 0.0")
@@ -290,7 +290,8 @@ def test_delays_above_the_margin_do_not_converge_and_stay_inside(tmp_path: Path)
         "y_min": y0 + margin - traj.pos[..., 1].min(),
         "y_max": traj.pos[..., 1].max() - (y1 - margin),
     }
-    print("past the fence (m):", {k: round(float(v), 4) for k, v in out.items()})
+    print("past the fence (m):", {k: round(float(v), 4) for k, v in out.items()},
+          "guard actions:", [r["guard_actions"] for r in summary["per_robot"].values()])
     assert all(v < 0.08 for v in out.values()), out
     gaps = np.linalg.norm(traj.pos[:, :, None, :] - traj.pos[:, None, :, :], axis=-1)
     gaps[:, np.arange(4), np.arange(4)] = np.inf
