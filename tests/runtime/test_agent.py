@@ -468,9 +468,9 @@ def test_hostile_payloads_are_dropped_counted_and_do_not_move_the_robot() -> Non
         duplicate, old = got.pop("duplicate"), got.pop("old")
         assert duplicate + old == want.pop("duplicate") + want.pop("old"), (duplicate, old)
         # Which of the two depends on whether the replay beats r2's next State by its
-        # 20 ms: 5 to 20 of the 20 in twelve runs here, the machine's speed, not the
-        # fleet's; that the duplicate path is taken at all is what matters.
-        assert duplicate >= 1, (duplicate, old)
+        # 20 ms: 5 to 20 of the 20 in twelve quiet runs here, 0 of 20 in a CI run beside
+        # the suite's other workers: the machine's speed, not the fleet's. Both are
+        # counted by one path (Peers._check_seq); SeqFilter's own tests tell them apart.
         assert got == want, (got, want)
         assert r1.stats.stop_reason == "", r1.stats  # still driving on r2's real States
         # In formation from the start, r1 only answers UWB noise: a few mm. One accepted

@@ -38,6 +38,7 @@ child processes (the verdict worker).
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import json
 import os
@@ -66,6 +67,19 @@ def _tree_cpu_s(pid: int) -> float:
 
 def _margins(observer: c.DiagObserver) -> dict[str, dict[str, Any]]:
     return {r: d.get("margin", {}) for r, d in observer.snapshot().items()}
+
+
+def _holds(snap: dict[str, dict[str, Any]]) -> dict[str, tuple[int, str]]:
+    count: collections.Counter[str] = collections.Counter()
+    words: dict[str, str] = {}
+    for d in snap.values():
+        safety = d.get("safety", {})
+        if safety.get("driving"):
+            continue
+        code = str(safety.get("reason"))
+        count[code] += 1
+        words.setdefault(code, str(safety.get("why")))
+    return {code: (k, words[code]) for code, k in count.items()}
 
 
 def run(n: int, rate: float, window_s: float, settle_s: float, arming: str = "strict",
@@ -142,6 +156,9 @@ def run(n: int, rate: float, window_s: float, settle_s: float, arming: str = "st
             "verdict_age_s_max": max((a for a in ages if a is not None), default=None),
             "elected": sorted({str(m["elected"]) for m in margins.values() if m.get("elected")}),
             "driving": sum(1 for d in snap.values() if d.get("safety", {}).get("driving")),
+            # why the others do not drive, as their diags say it: each hold's code, how
+            # many hold for it, and one of their explanations
+            "holds": {code: [n_code, why] for code, (n_code, why) in _holds(snap).items()},
             "stable": margins.get("r1", {}).get("stable"),
             "window_s": round(wall, 1),
         })
@@ -168,6 +185,8 @@ def _print(rows: list[dict[str, Any]]) -> None:
             f"{r['load_average'][0]}-{r['load_average'][1]}", r["verdicts_in_window"],
             r["verdict_period_s"], r["verdict_age_s_max"], f"{r['driving']}/{r['robots']}",
         )))
+        if r.get("holds"):
+            print(f"  {r['robots']} robots, holding: {r['holds']}")
 
 
 def main() -> int:
