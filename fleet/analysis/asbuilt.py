@@ -461,13 +461,20 @@ def scale_cap_for(ideal_margin: float) -> float:
     return min(SCALE_CAP, 1.25 * ideal_margin + 0.5) if math.isfinite(ideal_margin) else 20.0
 
 
+def _cap(ideal_margin: float, margin_cap: float | None) -> float:
+    cap = scale_cap_for(ideal_margin)
+    return cap if margin_cap is None else min(cap, max(1.0, margin_cap))
+
+
 def config_verdict(cfg: FleetConfig, topo: Topology | None = None,
-                   ideal_margin: float = math.inf) -> AsBuiltVerdict:
+                   ideal_margin: float = math.inf,
+                   margin_cap: float | None = None) -> AsBuiltVerdict:
     """The as-built verdict of a fleet file: its gains (k3 included), zeta range, self
     delay and ``[plant]``; the walk stops at :func:`scale_cap_for` the ideal model's
-    margin."""
+    margin, or at ``margin_cap`` (at least 1) when that is lower: the margin is then
+    reported as ``margin_cap``, ``capped``."""
     topo = topo or Topology.from_config(cfg)
-    cap = scale_cap_for(ideal_margin)
+    cap = _cap(ideal_margin, margin_cap)
     return asbuilt_verdict(
         topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
         plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap, k3=cfg.gains.k3,

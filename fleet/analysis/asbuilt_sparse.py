@@ -66,10 +66,10 @@ from fleet.analysis.asbuilt import (
     MarginResult,
     TimingDraw,
     _breakpoints,
+    _cap,
     _quotient,
     _zetas,
     plants_of,
-    scale_cap_for,
     timing_draws,
     verdict_of,
     with_timing,
@@ -496,10 +496,11 @@ def _asbuilt_verdict(topo: Topology, k1: float, k2: float, zeta_range: tuple[flo
 
 
 def config_verdict(cfg: FleetConfig, topo: Topology | None = None,
-                   ideal_margin: float = math.inf) -> AsBuiltVerdict:
+                   ideal_margin: float = math.inf,
+                   margin_cap: float | None = None) -> AsBuiltVerdict:
     """:func:`fleet.analysis.asbuilt.config_verdict` on this module's walk."""
     topo = topo or Topology.from_config(cfg)
-    cap = scale_cap_for(ideal_margin)
+    cap = _cap(ideal_margin, margin_cap)
     return asbuilt_verdict(
         topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
         plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap, k3=cfg.gains.k3,
@@ -513,7 +514,8 @@ SPARSE_FROM_ROBOTS = 5
 
 
 def fleet_config_verdict(cfg: FleetConfig, topo: Topology | None = None,
-                         ideal_margin: float = math.inf) -> AsBuiltVerdict:
+                         ideal_margin: float = math.inf,
+                         margin_cap: float | None = None) -> AsBuiltVerdict:
     """The as-built verdict on ``cfg``'s delays by the walk that suits its size: this
     module's from :data:`SPARSE_FROM_ROBOTS` robots, :mod:`fleet.analysis.asbuilt`'s
     below. Both give the same verdict (tests/analysis/test_asbuilt_sparse.py)."""
@@ -521,5 +523,5 @@ def fleet_config_verdict(cfg: FleetConfig, topo: Topology | None = None,
 
     topo = topo or Topology.from_config(cfg)
     if topo.n >= SPARSE_FROM_ROBOTS:
-        return config_verdict(cfg, topo, ideal_margin)
-    return asbuilt.config_verdict(cfg, topo, ideal_margin)
+        return config_verdict(cfg, topo, ideal_margin, margin_cap)
+    return asbuilt.config_verdict(cfg, topo, ideal_margin, margin_cap)

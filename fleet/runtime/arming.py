@@ -93,6 +93,7 @@ from fleet.runtime.procs import worker_init
 __all__ = [
     "CELL_FLOOR_S",
     "GRID_RATIO",
+    "MARGIN_CAP",
     "MIN_INTERVAL_S",
     "SETTLE_S",
     "TAKEOVER_S",
@@ -122,6 +123,11 @@ SETTLE_S = 5.0  # a robot never seen alive counts as gone only after this long
 STANDBY = 2  # the first robots of the order start their worker with the agent
 WORKER_NICE = 10
 _CHECK_S = 0.2
+# The verdict's margin is searched no further than this delay scale (reported as this,
+# read "at least"): whether a robot may move depends on scale 1 alone, and the walk
+# above is where the cost is (32 robots at 50 Hz on loopback ages: 6.8 s to x2, 65 s
+# to their margin of x10.7, one quiet core).
+MARGIN_CAP = 2.0
 
 
 def _link_age(values: list[float]) -> float:
@@ -213,7 +219,8 @@ def _verdict_job(
     from fleet.analysis.analyze import analyze
     from fleet.analysis.margin import analyze_measured
 
-    report = analyze(cfg) if ages is None else analyze_measured(cfg, ages, "age_at_use")
+    report = (analyze(cfg, margin_cap=MARGIN_CAP) if ages is None
+              else analyze_measured(cfg, ages, "age_at_use", margin_cap=MARGIN_CAP))
     d = report["delays"]
     stable = d.get("stable")
     return (
@@ -489,8 +496,9 @@ class MarginWatch:
                     log.warning("%sdelay margin lost: %s; %s", who,
                                 v.explain(self.robot_id or ""), then)
                 elif was is False:
-                    log.warning("%sdelay margin regained (delays may grow x%.2f)", who,
-                                v.delay_scale_margin or 0.0)
+                    grow = v.delay_scale_margin or 0.0
+                    log.warning("%sdelay margin regained (delays may grow x%.2f%s)", who, grow,
+                                " or more" if grow >= MARGIN_CAP else "")
                 was = stable
 
     def _adopt(self, job: _Job, now: float) -> None:

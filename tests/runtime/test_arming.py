@@ -12,7 +12,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from fleet.config import parse_config
-from fleet.runtime.arming import CELL_FLOOR_S, GRID_RATIO, MarginWatch, quantize_up
+from fleet.runtime.arming import CELL_FLOOR_S, GRID_RATIO, MARGIN_CAP, MarginWatch, quantize_up
 
 RING = """
 [fleet]
@@ -104,9 +104,10 @@ def test_warn_mode_judges_the_configured_then_the_measured_delays_and_logs_the_l
         v = watch.verdict()
         assert v is not None and v.delay_scale_margin is not None
         cell = quantize_up(0.060 + CELL_FLOOR_S) - CELL_FLOOR_S  # 60 ms, rounded up
-        want = analyze_measured(cfg, dict.fromkeys(watch.links, cell),
-                                "age_at_use")["delays"]["delay_scale_margin"]
-        assert v.delay_scale_margin == pytest.approx(want)  # fleet monitor's verdict
+        # fleet monitor's verdict, its margin searched as far as the arming's
+        want = analyze_measured(cfg, dict.fromkeys(watch.links, cell), "age_at_use",
+                                margin_cap=MARGIN_CAP)["delays"]["delay_scale_margin"]
+        assert v.delay_scale_margin == pytest.approx(want)
         assert v.explain("r2") == ""
         with caplog.at_level(logging.WARNING, logger="fleet.runtime.arming"):
             _wait(watch, lambda v: v.stable is False, 400.0)  # far over the margin
