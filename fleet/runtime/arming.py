@@ -3,9 +3,10 @@
 One verdict for the whole fleet, computed by one agent. The verdict is the one
 ``fleet monitor`` and ``fleet demo``'s summary give:
 :func:`fleet.analysis.margin.analyze_measured` on each link's age at use (the loop as
-built; each age less half a period is the link's transport delay). It costs 0.8 s of CPU
-for 4 robots and ~20 s for 16 (it grows as n^3), so every agent computing it, as this
-module once did, loaded a 16-robot fleet on 2 cores to 18-35.
+built; each age less half a period is the link's transport delay), its margin searched
+no further than :data:`MARGIN_CAP`. On loopback ages it costs 0.25 s of CPU for a ring of
+4, 1.4 s for 16 and 6.8 s for 32; every agent computing it, as this module once did,
+loaded a 16-robot fleet on 2 cores to 18-35.
 
 Who computes it. The *elected* agent: the first robot of the fleet file's order
 (``[[robots]]``; r1 of ``fleet demo --robots N``) whose agent is alive by its Zenoh
