@@ -107,8 +107,8 @@ def test_ping_measures_the_physical_experiment_and_strict_arming_lets_it_go(
     # A loaded host adds to the means it judges (the suite beside it once took the
     # margin to x0.78 of the configured one; the medians below stayed in their bounds):
     # the bound gives way by the most any link's mean, sampling period added, grew.
-    grown = max((r["one_way_stats_ms"]["mean"] + 20.0) / (r["configured_delay_s"] * 1e3 + 20.0)
-                for r in report["links"])
+    grown = max((r["one_way_stats_ms"]["mean"] + r["sampling_ms"])
+                / (r["configured_delay_s"] * 1e3 + r["sampling_ms"]) for r in report["links"])
     print("ping clock margin", report["delay_scale_margin"], "configured", configured,
           "links' means grew up to", round(grown, 3))
     assert 0.85 * configured / max(1.0, grown) <= report["delay_scale_margin"]

@@ -85,15 +85,11 @@ class Added(list[float]):
     at_least: list[float]
 
 
-def _added_delays_ms(proxied: socket.socket, direct: socket.socket, n: int) -> Added:
-    """The proxy's added delay per message, interleaved with direct ones (:class:`Added`)."""
-    return _added_beside([proxied], direct, n)[0]
-
-
 def _added_beside(proxied: list[socket.socket], direct: socket.socket, n: int) -> list[Added]:
-    """:func:`_added_delays_ms` for several proxies at once, their messages interleaved:
-    a reference proxy with a fixed delay then measures, side by side, what this
-    machine's thread wake-ups add to every proxy's delay at that moment."""
+    """Each proxy's added delay per message (:class:`Added`), their messages interleaved
+    with each other's and with direct ones: a reference proxy with a fixed delay then
+    measures, side by side, what this machine's thread wake-ups add to every proxy's
+    delay at that moment."""
     through: list[list[float]] = [[] for _ in proxied]
     plain = []
     for i in range(n):
@@ -157,6 +153,11 @@ def test_schedule_bandwidth_serialises_chunks() -> None:
 REF_MS = 2.0  # the reference proxy's delay in the fixed-delay tests
 
 
+def _beyond_reference(added: Added, path: Added) -> float:
+    """The median added delay less what the reference proxy took beyond its REF_MS."""
+    return statistics.median(added) - max(0.0, statistics.median(path) - REF_MS)
+
+
 def test_fixed_delay_within_1ms(echo_server: TcpServer) -> None:
     proxy = Proxy(LOCALHOST, echo_server.port, forward=Impairment(delay_ms=20.0))
     # a proxy of 2 ms beside it: what the proxy's own path and this machine's wake-ups
@@ -167,8 +168,7 @@ def test_fixed_delay_within_1ms(echo_server: TcpServer) -> None:
             _connect(echo_server.port) as direct:
         _added_beside([proxied, plain], direct, 3)  # warm-up: first-use costs
         added, path = _added_beside([proxied, plain], direct, 50)
-        assert statistics.median(added) - max(0.0, statistics.median(path) - REF_MS) == \
-            pytest.approx(20.0, abs=1.0)
+        assert _beyond_reference(added, path) == pytest.approx(20.0, abs=1.0)
         assert min(added.at_least) >= 19.9  # never early
         stats = proxy.stats()
         assert stats.bytes_forward == stats.bytes_backward == 53 * 16
@@ -186,13 +186,11 @@ def test_backward_delay_adds_up(echo_server: TcpServer) -> None:
     with proxy, bare, _connect(proxy.port) as proxied, _connect(bare.port) as plain, \
             _connect(echo_server.port) as direct:
         added, path = _added_beside([proxied, plain], direct, 20)
-        assert statistics.median(added) - max(0.0, statistics.median(path) - REF_MS) == \
-            pytest.approx(12.0, abs=1.0)
+        assert _beyond_reference(added, path) == pytest.approx(12.0, abs=1.0)
         # set() applies from the next chunk on.
         proxy.set(backward=Impairment())
         added, path = _added_beside([proxied, plain], direct, 20)
-        assert statistics.median(added) - max(0.0, statistics.median(path) - REF_MS) == \
-            pytest.approx(7.0, abs=1.0)
+        assert _beyond_reference(added, path) == pytest.approx(7.0, abs=1.0)
 
 
 def test_jitter_bounds_on_the_wire(echo_server: TcpServer) -> None:
