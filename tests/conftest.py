@@ -77,6 +77,10 @@ TIMING = (
     "net/test_survey.py", "net/test_clock_sync.py", "net/test_netns_router.py",
     "ops/test_asbuilt_boundary.py", "ops/test_verdicts_agree.py",
     "ops/test_demo.py::test_agent_with_an_offset_clock_still_converges",
+    # the runtime against the model, 4 cm: the model's loop ticks on time; beside a second
+    # fleet the agents' ticks were late by 11-17 ms at p99 (1 ms alone) and the RMS 2.3 cm
+    # (1.4 alone), 5.3 cm in CI with the computations too
+    "ops/test_demo.py::test_demo_agrees_with_fleet_sim",
     "ops/test_identify.py::test_identify_recovers_the_emulated_lag",
     "ops/test_ping_e2e.py::test_ping_measures_the_physical_experiment",
     "runtime/test_agent.py::test_agents_run_together",
