@@ -246,6 +246,16 @@ def _add_agent(sub: Any) -> None:
         "runs 32 robots on 2 cores; it starves normal processes such as netem proxies: "
         "docs/scaling.md)",
     )
+    ag.add_argument(
+        "--switch-interval",
+        type=positive(float),
+        default=None,
+        metavar="SECONDS",
+        help="how long a thread of this process may hold the interpreter lock while "
+        "another waits for it (Python's sys.setswitchinterval; its default is 0.005): a "
+        "woken control loop waits at most about this long for Zenoh's or a serial "
+        "reader's thread (0.0005 for a host of 32 emulated robots: docs/scaling.md)",
+    )
     ag.set_defaults(func=cmd_agent)
 
 
@@ -483,6 +493,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, handlers=[handler])
     if args.rt_all_threads and not args.rt_priority:
         raise FleetError("--rt-all-threads: give the priority too, --rt-priority N")
+    if args.switch_interval is not None:
+        sys.setswitchinterval(args.switch_interval)
+        logging.getLogger("fleet.agent").info(
+            "interpreter switch interval %g s", sys.getswitchinterval())
     plan = _agent_plan(args, ids, cfg)
     shared = _shared_session_config(cfg, plan) if args.shared_session else None
     agents = [

@@ -364,3 +364,15 @@ def test_config_warnings() -> None:
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: str(p.relative_to(ROOT)))
 def test_the_examples_warn_of_nothing(path: Path) -> None:
     assert config_warnings(load_config(path)) == []
+
+
+@pytest.mark.parametrize("value", ["0", "-0.001", "fast"])
+def test_a_switch_interval_that_is_not_a_positive_time_is_one_line_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], value: str,
+) -> None:
+    """Refused by the parser, before the config is read or any device opened."""
+    code, out, err = run(["agent", "--config", write(tmp_path, PAIR), "--robot", "r1,r2",
+                          "--switch-interval", value], capsys)
+    line = one_line(err)
+    assert code == 2 and line.startswith("fleet agent: error: argument --switch-interval"), line
+    assert out == ""

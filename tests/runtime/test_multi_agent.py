@@ -131,7 +131,8 @@ def _emulator(tmp_path: Path, rt_priority: int = 0) -> Iterator[tuple[Path, subp
         "",
         pytest.param("--rt-all-threads",
                      marks=pytest.mark.skipif(not RT_OK, reason="no SCHED_FIFO")),
-        "--shared-session",
+        # the bench's layout of a 32-robot host: one session, a short switch interval
+        "--shared-session --switch-interval 0.0005",
     ],
 )
 def test_two_agents_in_one_process_drive_publish_and_both_e_stop(
@@ -149,7 +150,7 @@ def test_two_agents_in_one_process_drive_publish_and_both_e_stop(
              "-l", f"r1={p1}", "-l", f"r2={p2}", "-e", f"r2={p1}",
              "--log", f"r1={tmp_path / 'r1.mcap'}", "--log", f"r2={tmp_path / 'r2.mcap'}",
              *(["--rt-priority", "10"] if RT_OK else []),
-             *([mode] if mode else [])],
+             *mode.split()],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         seen: dict[str, State] = {}
@@ -197,6 +198,8 @@ def test_two_agents_in_one_process_drive_publish_and_both_e_stop(
             bus.close()
             _out, err = _stop(agent)
         assert agent.returncode == 0, err[-3000:]
+        if "--switch-interval" in mode:
+            assert "interpreter switch interval 0.0005 s" in err, err[-3000:]
         # every robot's line names it; the summary line per robot, e-stop engaged
         for rid in ("r1", "r2"):
             assert f"[{rid}] {rid}: e-stop engaged" in err, err[-3000:]
