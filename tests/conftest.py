@@ -51,6 +51,7 @@ COMPUTE_ONLY = frozenset({
     "recording/test_foxglove_schema_subset.py", "recording/test_mcap_read.py",
     "recording/test_replay_check.py",
     "report/test_plotting.py",
+    "runtime/test_arming_outdated.py",
     "security/test_acl.py", "security/test_certs.py", "security/test_hostile_names.py",
     "security/test_security_cli.py", "security/test_zenoh_config.py",
     "test_layers.py",

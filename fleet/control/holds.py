@@ -17,7 +17,9 @@ The agent checks, each tick and in this order (the first that holds wins):
 3. the delay margin under ``[safety] arming = "strict"`` (the default; ``margin:...``,
    :mod:`fleet.runtime.arming`): no verdict yet (``margin:no verdict yet``, ``... from
    r1``), none fresh (``margin:stale r1 4.2 s``: the elected agent's last verdict is
-   that old), a link not measured (``margin:unmeasured r1->r2``) or the margin lost
+   that old), a link not measured (``margin:unmeasured r1->r2``), a stable verdict
+   outgrown by the ages for a minute (``margin:outdated r1->r2 age 96 ms, judged at 74 ms,
+   61 s ago``) or the margin lost
    (``margin:lost r1->r2 delay 231 ms (configured), ...``);
 4. until the robot has first moved, ``start_together``: some robot of the fleet has
    not reported itself ready (``waiting_for_fleet``), or the start the fleet agreed on
@@ -163,6 +165,11 @@ def describe(reason: str, safety: SafetySection | None = None) -> str:
             who, _, age = detail.removeprefix("stale").strip().partition(" ")
             return (f"no fresh delay-margin verdict (arming = strict): the last from {who or '?'}"
                     f" is {age or '?'} old (its agent stopped, or the link to it is down)")
+        if detail.startswith("outdated"):
+            what = detail.removeprefix("outdated").strip()
+            return ("held by the delay margin (arming = strict): the verdict is outdated, "
+                    f"{what} (no newer verdict: the computer that computes it may be too "
+                    "busy)")
         if detail.startswith("unmeasured"):
             link = detail.removeprefix("unmeasured").strip()
             return f"held by the delay margin (arming = strict): link {link} not measured yet"

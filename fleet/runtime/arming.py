@@ -55,7 +55,11 @@ Freshness. An agent goes by its own verdict if it is the elected one, else by th
 last verdict heard from the robot it elects, and only while that is at most
 :data:`VERDICT_STALE_S` old (three missed periods); without one, by the freshest
 verdict heard from any robot within that bound (the moment between two elected agents);
-without any the verdict is unknown.
+without any the verdict is unknown. A stable verdict is outdated, and no verdict, once
+some link's fresh age has been above the one it judged for :data:`OUTDATED_S` with no
+verdict computed since: each agent checks this on the ages it hears, so a fleet whose
+elected agent cannot keep up (a busy computer) holds instead of driving on delays no
+verdict judged.
 
 ``[safety] arming``:
 
@@ -63,6 +67,7 @@ without any the verdict is unknown.
   not "stable" (unknown counts as not stable), and holds (``margin:...``) if it is lost
   while moving; it resumes when it is back. The reasons: ``margin:no verdict yet``,
   ``margin:stale <id> <s> s`` (no fresh verdict), ``margin:unmeasured <link>``,
+  ``margin:outdated <link> age <ms> ms, judged at <ms> ms, <s> s ago``,
   ``margin:lost <link> ...`` (:func:`fleet.control.holds.describe` words them);
 * ``"warn"``: the same verdict, only logged when lost and when back;
 * ``"off"``: nothing is computed or read.
@@ -119,6 +124,10 @@ CELL_FLOOR_S = 0.02  # the grid is on age + this: cells of at least 1 ms at smal
 MIN_SAMPLES = 5  # a link is measured once it has this many per-second ages
 VERDICT_PERIOD_S = 1.0  # the elected agent sends its verdict at least this often
 VERDICT_STALE_S = 3.0  # a verdict heard longer ago than this is no verdict
+# a stable verdict that some link's age has outgrown this long, none computed since, is
+# no verdict (module doc): longer than REFRESH_S plus a verdict's time on a busy machine,
+# so that an elected agent whose ages sit a cell below another's never holds the fleet
+OUTDATED_S = 60.0
 TAKEOVER_S = 1.0  # the next robot is elected this long after a token went
 SETTLE_S = 5.0  # a robot never seen alive counts as gone only after this long
 STANDBY = 2  # the first robots of the order start their worker with the agent
@@ -276,6 +285,8 @@ class MarginWatch:
         self._local_checked = -math.inf  # when the thread last confirmed _local
         self._leader: str | None = robot_id
         self._down_since: dict[str, float] = {}
+        self._outgrown_since: float | None = None  # some age above the verdict's since
+        self._outdated_why = ""  # margin:outdated ... while that has lasted OUTDATED_S
         self._seen_alive: set[str] = set()
         self._runner = ThreadRunner("margin-watch", self._run, what="margin watch", logger=log)
         self._pool: ProcessPoolExecutor | None = None
@@ -357,7 +368,8 @@ class MarginWatch:
         now = time.monotonic()
         v, age, source = self._current(now)
         if v is not None:
-            return v.explain(self.robot_id or "")
+            # the outgrown ages are judged by the checking thread, not on the loop's tick
+            return v.explain(self.robot_id or "") or self._outdated_why
         if age is not None:  # heard once, but not lately
             return f"{MARGIN}:stale {source} {age:.1f} s"
         if source and source != self.robot_id:
@@ -433,6 +445,41 @@ class MarginWatch:
         missing = tuple(k for k in self.links if k not in fresh)
         return fresh, missing
 
+    def _outgrowing(self, v: MarginVerdict) -> tuple[tuple[str, str], float, float] | None:
+        """A link whose fresh age at use (rounded up, as the elected agent judges them) is
+        above the one ``v`` judged it at, with both ages; None when ``v`` covers them all
+        (or judged no measured ages)."""
+        if v.basis != "measured" or v.missing or not v.delays:
+            return None
+        ages, _missing = self.current_delays()
+        for k, age in ages.items():
+            judged = v.delays.get(k)
+            # 1e-4: the judged delays on the wire are rounded to the µs
+            if judged is not None and age > (judged + self._half_period) * (1 + 1e-4):
+                return k, age, judged + self._half_period
+        return None
+
+    def _watch_outgrown(self, now: float) -> None:
+        """The checking thread: the reason to hold once the verdict gone by is outdated
+        (``margin:outdated ...``): it is stable, but some age has been above the one it
+        judged, with no verdict computed since, for :data:`OUTDATED_S`."""
+        v, age, _source = self._current(now)
+        over = None if v is None or not v.stable else self._outgrowing(v)
+        if v is None or age is None or over is None:
+            self._outgrown_since, self._outdated_why = None, ""
+            return
+        if self._outgrown_since is None:
+            self._outgrown_since = now
+        # a verdict computed after the ages outgrew the last one judged older ages still
+        # (the elected agent's may lag by a cell): it restarts the wait
+        since = max(self._outgrown_since, now - age)
+        if now - since < OUTDATED_S:
+            self._outdated_why = ""
+            return
+        (src, dst), at_use, judged = over
+        self._outdated_why = (f"{MARGIN}:outdated {src}->{dst} age {at_use * 1e3:.0f} ms, "
+                              f"judged at {judged * 1e3:.0f} ms, {now - since:.0f} s ago")
+
     @staticmethod
     def _needs_verdict(
         ages: dict[tuple[str, str], float], last: dict[tuple[str, str], float] | None
@@ -486,6 +533,7 @@ class MarginWatch:
                     last_pub = now
             else:
                 job.drop_if_done()
+            self._watch_outgrown(now)
             v = self.verdict()
             stable = None if v is None else v.stable
             if stable is not None and stable != was:
