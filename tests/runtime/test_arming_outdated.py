@@ -105,11 +105,11 @@ def test_a_verdict_outgrown_for_a_minute_with_none_newer_holds(
     f.ages_ms[("r2", "r3")] = 100.0  # a link degrades; the elected agent does not keep up
     verdict = f.watch.verdict()
     assert verdict is not None
-    for waited in range(1, 4):  # the median of three per-second ages counts it
+    waited = 0
+    while f.watch._outgrowing(verdict) is None and waited < 5:
         f.second()
-        if f.watch._outgrowing(verdict) is not None:
-            break
-    assert waited <= 2
+        waited += 1
+    assert waited <= 2  # the median of three per-second ages counts it
     outgrown_at = f.clock.t
     while f.clock.t < outgrown_at + OUTDATED_S - 2.0:
         f.second()
