@@ -126,15 +126,53 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
     fleet too) and teardown included: exclusively if it judges timing, shared
     otherwise. Outermost hook: the wait comes before the test's timeout starts."""
     if not os.environ.get("PYTEST_XDIST_WORKER") or _compute_only(item):
+        item.stash[_CPU_AT_START] = _cpu_jiffies()
         yield
         return
     mode = fcntl.LOCK_EX if _judges_timing(item) else fcntl.LOCK_SH
     with open(_lock_path(item.config), "a+b") as lock:
         fcntl.flock(lock, mode)
+        item.stash[_CPU_AT_START] = _cpu_jiffies()
         try:
             yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+# What the machine did while a test ran, printed with its failure: on this project's
+# virtual machine the host has taken up to 0.67 of the 2 cores for seconds at a time
+# (0.37 on average over one whole suite, against 0.01 idle), and a fleet whose latencies,
+# clock offsets or margin side are judged to a millisecond then misses (5 and 7 timing
+# failures in two such runs, none in a run the host left alone).
+_CPU_AT_START = pytest.StashKey[tuple[int, int, int] | None]()
+
+
+def _cpu_jiffies() -> tuple[int, int, int] | None:
+    """(steal, busy, total) jiffies of the whole machine from /proc/stat, or None."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = [int(x) for x in fh.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    if len(fields) < 8:
+        return None
+    idle = fields[3] + fields[4]
+    return fields[7], sum(fields) - idle - fields[7], sum(fields)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
+    outcome = yield
+    report: pytest.TestReport = outcome.get_result()
+    start, now = item.stash.get(_CPU_AT_START, None), _cpu_jiffies()
+    if not report.failed or start is None or now is None or now[2] <= start[2]:
+        return
+    cores = os.cpu_count() or 1
+    total = now[2] - start[2]
+    steal, busy = ((now[k] - start[k]) / total * cores for k in (0, 1))
+    report.sections.append(("machine", (
+        f"while this test ran (set-up included): the hypervisor took {steal:.2f} of the "
+        f"{cores} cores (steal), everything here kept {busy:.2f} busy")))
 
 
 def _judges_timing(item: pytest.Item) -> bool:
