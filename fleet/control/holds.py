@@ -19,7 +19,7 @@ The agent checks, each tick and in this order (the first that holds wins):
    r1``), none fresh (``margin:stale r1 4.2 s``: the elected agent's last verdict is
    that old), a link not measured (``margin:unmeasured r1->r2``), a stable verdict
    outgrown by the ages for a minute (``margin:outdated r1->r2 age 96 ms, judged at 74 ms,
-   61 s ago``) or the margin lost
+   for 61 s``) or the margin lost
    (``margin:lost r1->r2 delay 231 ms (configured), ...``);
 4. until the robot has first moved, ``start_together``: some robot of the fleet has
    not reported itself ready (``waiting_for_fleet``), or the start the fleet agreed on

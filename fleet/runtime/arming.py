@@ -67,7 +67,7 @@ verdict judged.
   not "stable" (unknown counts as not stable), and holds (``margin:...``) if it is lost
   while moving; it resumes when it is back. The reasons: ``margin:no verdict yet``,
   ``margin:stale <id> <s> s`` (no fresh verdict), ``margin:unmeasured <link>``,
-  ``margin:outdated <link> age <ms> ms, judged at <ms> ms, <s> s ago``,
+  ``margin:outdated <link> age <ms> ms, judged at <ms> ms, for <s> s``,
   ``margin:lost <link> ...`` (:func:`fleet.control.holds.describe` words them);
 * ``"warn"``: the same verdict, only logged when lost and when back;
 * ``"off"``: nothing is computed or read.
@@ -478,7 +478,7 @@ class MarginWatch:
             return
         (src, dst), at_use, judged = over
         self._outdated_why = (f"{MARGIN}:outdated {src}->{dst} age {at_use * 1e3:.0f} ms, "
-                              f"judged at {judged * 1e3:.0f} ms, {now - since:.0f} s ago")
+                              f"judged at {judged * 1e3:.0f} ms, for {now - since:.0f} s")
 
     @staticmethod
     def _needs_verdict(
