@@ -90,6 +90,10 @@ TIMING = (
     "runtime/test_gc_pauses.py", "runtime/test_realtime.py",
     # a proxy's added delay, to a few ms (beside a package build: 17.4 ms where 2-8 come)
     "sim_hw/test_netem.py::test_jitter_bounds_on_the_wire",
+    # a delay to 1 ms: the backward one measured 14.96 ms for 12 beside a fleet and the
+    # computations (2.00 cores busy, no steal), the fixed one 21.58 for 20 in another run
+    "sim_hw/test_netem.py::test_fixed_delay_within_1ms",
+    "sim_hw/test_netem.py::test_backward_delay_adds_up",
     "sim_hw/test_netem.py::test_loss_is_a_stall_not_a_gap",
 )
 _NICE = 10
