@@ -445,13 +445,13 @@ class MarginWatch:
         missing = tuple(k for k in self.links if k not in fresh)
         return fresh, missing
 
-    def _outgrowing(self, v: MarginVerdict) -> tuple[tuple[str, str], float, float] | None:
+    def _outgrowing(self, v: MarginVerdict, ages: dict[tuple[str, str], float]
+                    ) -> tuple[tuple[str, str], float, float] | None:
         """A link whose fresh age at use (rounded up, as the elected agent judges them) is
         above the one ``v`` judged it at, with both ages; None when ``v`` covers them all
-        (or judged no measured ages)."""
+        (or judged no measured ages). ``ages``: :meth:`current_delays`'s."""
         if v.basis != "measured" or v.missing or not v.delays:
             return None
-        ages, _missing = self.current_delays()
         for k, age in ages.items():
             judged = v.delays.get(k)
             # 1e-4: the judged delays on the wire are rounded to the µs
@@ -459,12 +459,12 @@ class MarginWatch:
                 return k, age, judged + self._half_period
         return None
 
-    def _watch_outgrown(self, now: float) -> None:
+    def _watch_outgrown(self, now: float, ages: dict[tuple[str, str], float]) -> None:
         """The checking thread: the reason to hold once the verdict gone by is outdated
         (``margin:outdated ...``): it is stable, but some age has been above the one it
         judged, with no verdict computed since, for :data:`OUTDATED_S`."""
         v, age, _source = self._current(now)
-        over = None if v is None or not v.stable else self._outgrowing(v)
+        over = None if v is None or not v.stable else self._outgrowing(v, ages)
         if v is None or age is None or over is None:
             self._outgrown_since, self._outdated_why = None, ""
             return
@@ -526,14 +526,17 @@ class MarginWatch:
                 if leader == self.robot_id:
                     self._adopt(job, now)
             self._leader = leader
+            # once per check: the elected agent judges these, every agent checks its
+            # verdict against them
+            ages, missing = self.current_delays()
             if self.elected():
-                changed = self._lead(job, now)
+                changed = self._lead(job, now, ages, missing)
                 if self._publish is not None and (changed or now - last_pub >= VERDICT_PERIOD_S):
                     self._send(now)
                     last_pub = now
             else:
                 job.drop_if_done()
-            self._watch_outgrown(now)
+            self._watch_outgrown(now, ages)
             v = self.verdict()
             stable = None if v is None else v.stable
             if stable is not None and stable != was:
@@ -567,9 +570,10 @@ class MarginWatch:
             k: d + self._half_period for k, d in mv.delays.items()}
         job.last_start = computed
 
-    def _lead(self, job: _Job, now: float) -> bool:
-        """One check as the elected agent; True when the verdict changed."""
-        ages, missing = self.current_delays()
+    def _lead(self, job: _Job, now: float, ages: dict[tuple[str, str], float],
+              missing: tuple[tuple[str, str], ...]) -> bool:
+        """One check as the elected agent on this check's :meth:`current_delays`; True
+        when the verdict changed."""
         job.measured_once = job.measured_once or not missing
         changed = False
         if job.pending is not None and job.pending.done():

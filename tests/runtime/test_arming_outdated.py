@@ -87,7 +87,7 @@ class _Fleet:
                 stable=True, delay_scale_margin=1.6, rightmost_real=-0.5, computed_by="r1",
                 age_s=self.clock.t - self.computed_at, verdicts=self.seq,
                 delays=tuple((a, b, d) for (a, b), d in self.judged.items()), missing=()))
-        self.watch._watch_outgrown(self.clock.t)
+        self.watch._watch_outgrown(self.clock.t, self.watch.current_delays()[0])
 
     def reason(self) -> str:
         return self.watch.reason()
@@ -106,7 +106,7 @@ def test_a_verdict_outgrown_for_a_minute_with_none_newer_holds(
     verdict = f.watch.verdict()
     assert verdict is not None
     waited = 0
-    while f.watch._outgrowing(verdict) is None and waited < 5:
+    while f.watch._outgrowing(verdict, f.watch.current_delays()[0]) is None and waited < 5:
         f.second()
         waited += 1
     assert waited <= 2  # the median of three per-second ages counts it
