@@ -14,9 +14,11 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
+from _pytest.runner import runtestprotocol
 
 PHYSICAL_DEMO_S = 15.0
 TESTS = Path(__file__).resolve().parent
@@ -54,7 +56,7 @@ COMPUTE_ONLY = frozenset({
     "runtime/test_arming_outdated.py",
     "security/test_acl.py", "security/test_certs.py", "security/test_hostile_names.py",
     "security/test_security_cli.py", "security/test_zenoh_config.py",
-    "test_layers.py",
+    "test_layers.py", "test_suite_reruns.py",
 })
 FLEET_B = frozenset({
     "docs/test_hardware_guide.py",
@@ -164,19 +166,103 @@ def _cpu_jiffies() -> tuple[int, int, int] | None:
     return fields[7], sum(fields) - idle - fields[7], sum(fields)
 
 
+# A fleet test that failed while the hypervisor took at least STEAL_RERUN_CORES of the
+# machine runs again, up to STEAL_RERUNS times; a failure with the machine to ourselves
+# stands. Idle, the steal here is 0.01 cores; the timing failures of four suites on one
+# day came with 0.23-0.60 (each failed test's "machine" section), the two that came with
+# less (0.00 and 0.07) from our own load, since mended by running them alone. The failed
+# attempts are reported as reruns ("R"), with the steal that excused them.
+STEAL_RERUN_CORES = float(os.environ.get("OMNIFLEET_TEST_STEAL_RERUN_CORES", "0.15"))
+STEAL_RERUNS = 2
+
+
+def _shares(start: tuple[int, int, int] | None, now: tuple[int, int, int] | None,
+            ) -> tuple[float, float] | None:
+    """(steal, busy) cores between two /proc/stat readings, or None."""
+    if start is None or now is None or now[2] <= start[2]:
+        return None
+    cores = os.cpu_count() or 1
+    total = now[2] - start[2]
+    return (now[0] - start[0]) / total * cores, (now[1] - start[1]) / total * cores
+
+
+def _forget_failed_fixtures(item: pytest.Item) -> None:
+    """A fixture whose set-up raised keeps its error for the next test that asks for it
+    (a shared fleet that did not start): a rerun sets it up again instead."""
+    info = getattr(item, "_fixtureinfo", None)
+    for defs in (info.name2fixturedefs.values() if info is not None else ()):
+        for fixturedef in defs:
+            cached = fixturedef.cached_result
+            if cached is not None and cached[2] is not None:
+                # finish() runs its finalizers (pytest's post-finalizer hook) and forgets
+                # the error; of its request it reads only the node, for its messages
+                fixturedef.finish(SimpleNamespace(node=item))  # type: ignore[arg-type]
+
+
+def _rearm_timeout(item: pytest.Item) -> None:
+    """pytest-timeout's timer covers the whole protocol: each attempt gets its own."""
+    try:
+        from pytest_timeout import _get_item_settings
+    except ImportError:
+        return
+    settings = _get_item_settings(item)
+    if settings.timeout and not settings.func_only:
+        hook = item.config.hook
+        hook.pytest_timeout_cancel_timer(item=item)
+        hook.pytest_timeout_set_timer(item=item, settings=settings)
+
+
+@pytest.hookimpl(tryfirst=True, specname="pytest_runtest_protocol")
+def pytest_runtest_protocol_again_under_steal(
+    item: pytest.Item, nextitem: pytest.Item | None
+) -> bool | None:
+    """Runs a fleet test, again if it failed while the host took the CPU (above)."""
+    if _compute_only(item):
+        return None  # pytest's own protocol
+    ihook = item.ihook
+    ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
+    for attempt in range(STEAL_RERUNS + 1):
+        if attempt:
+            _forget_failed_fixtures(item)
+            _rearm_timeout(item)
+        start = item.stash[_CPU_AT_START] = _cpu_jiffies()
+        reports = runtestprotocol(item, nextitem=nextitem, log=False)
+        shares = _shares(start, _cpu_jiffies())
+        failed = any(r.failed for r in reports)
+        if (not failed or attempt == STEAL_RERUNS or shares is None
+                or shares[0] < STEAL_RERUN_CORES):
+            break
+        for r in reports:
+            if r.failed:
+                r.outcome = "rerun"  # type: ignore[assignment]
+                r.sections.append(("rerun", (
+                    f"attempt {attempt + 1} failed while the hypervisor took "
+                    f"{shares[0]:.2f} of the cores (at least {STEAL_RERUN_CORES:g} "
+                    "reruns it)")))
+                ihook.pytest_runtest_logreport(report=r)
+    for r in reports:
+        ihook.pytest_runtest_logreport(report=r)
+    ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
+    return True
+
+
+def pytest_report_teststatus(report: pytest.TestReport) -> tuple[str, str, str] | None:
+    if report.outcome == "rerun":  # type: ignore[comparison-overlap]
+        return "rerun", "R", "RERUN"
+    return None
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
     outcome = yield
     report: pytest.TestReport = outcome.get_result()
-    start, now = item.stash.get(_CPU_AT_START, None), _cpu_jiffies()
-    if not report.failed or start is None or now is None or now[2] <= start[2]:
+    shares = _shares(item.stash.get(_CPU_AT_START, None), _cpu_jiffies())
+    if not report.failed or shares is None:
         return
-    cores = os.cpu_count() or 1
-    total = now[2] - start[2]
-    steal, busy = ((now[k] - start[k]) / total * cores for k in (0, 1))
     report.sections.append(("machine", (
-        f"while this test ran (set-up included): the hypervisor took {steal:.2f} of the "
-        f"{cores} cores (steal), everything here kept {busy:.2f} busy")))
+        f"while this test ran (set-up included): the hypervisor took {shares[0]:.2f} of "
+        f"the {os.cpu_count() or 1} cores (steal), everything here kept {shares[1]:.2f} "
+        "busy")))
 
 
 def _judges_timing(item: pytest.Item) -> bool:
