@@ -85,6 +85,10 @@ TIMING = (
     # (1.4 alone), 5.3 cm in CI with the computations too
     "ops/test_demo.py::test_demo_agrees_with_fleet_sim",
     "ops/test_identify.py::test_identify_recovers_the_emulated_lag",
+    # the live view's snapshot once a second and the agents' jitter, busy windows against
+    # quiet: beside a second fleet (1.94 cores busy, 0.04 steal) a 6.6 s gap in CI, and
+    # 1.4-4.0 s gaps with the emulator 1.5-3.6 s behind in two copies run side by side
+    "ops/test_live_view.py::test_demo_with_clients",
     "ops/test_ping_e2e.py::test_ping_measures_the_physical_experiment",
     "runtime/test_agent.py::test_agents_run_together",
     "runtime/test_agent.py::test_run_together_keeps",

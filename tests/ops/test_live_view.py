@@ -665,6 +665,7 @@ def test_demo_with_clients(
         assert abs(got_between - sent) <= 2, (rid, got_between, sent)
     # the snapshot, once a second, with no gap, busy or not
     snaps = [m.rx_mono for m in a.messages(MONITOR_TOPIC)]
+    print(f"monitor snapshots: {len(snaps)}, longest gap {max(np.diff(snaps)):.2f} s")
     assert max(np.diff(snaps)) < 2.5, np.diff(snaps)
 
     # the agents' loops: the busy windows against the quiet ones, pooled over the agents

@@ -36,6 +36,22 @@ def _quiet() -> Console:
     return Console(file=StringIO(), width=120)
 
 
+def _wait_moving(fleet: LocalFleet, timeout_s: float = 40.0, speed: float = 0.05) -> None:
+    """Until some robot moves faster than ``speed`` (m/s) on the emulator's ground truth.
+    Strict arming holds a fleet until its first verdict, which on a machine busy with
+    other work came after more than the 4 s this test once waited ("the fleet never
+    moved before the links were slowed", 1.82 cores busy, 0.05 stolen)."""
+    path = fleet.truth_path
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists():
+            traj = read_truth(path, fleet.cfg.robot_ids)
+            if traj.t.size and np.linalg.norm(traj.vel, axis=-1).max() > speed:
+                return
+        time.sleep(0.25)
+    raise AssertionError(f"no robot moved faster than {speed} m/s in {timeout_s:g} s")
+
+
 def _wait_links_up(fleet: LocalFleet, timeout_s: float = 30.0) -> None:
     """Until every agent's diag shows States from each of its in-neighbours: the demo
     is "up" once every agent's liveliness token is seen, which can be before every
@@ -207,7 +223,8 @@ def test_strict_arming_stops_the_fleet_when_the_margin_is_lost_while_moving(
 
     def on_ready(fleet: LocalFleet) -> None:
         _wait_links_up(fleet)
-        time.sleep(4.0)  # moving
+        _wait_moving(fleet)
+        time.sleep(1.0)  # moving for a while
         address = parse_address(json.loads(fleet.netem_path.read_text())["netem_control"])
         reply = control(address, {"cmd": "set", "link": "*", "forward": {"delay_ms": 400.0},
                                   "backward": {"delay_ms": 400.0}})
