@@ -55,8 +55,9 @@ The server never slows the fleet:
   keep at most :data:`UNSENT_LIMIT_BYTES` unsent (``TCP_NOTSENT_LOWAT``,
   :mod:`fleet.net.unsent_limit`) and the rest waits where the SDK can drop it;
 * in ``fleet demo`` the view's own monitor judges at nice 10 (:data:`VERDICT_NICE`,
-  :meth:`LiveView.on_bus`): the as-built verdict, about 0.4 s of CPU each time the
-  ages move and by far the view's largest cost, takes the CPU the fleet leaves first;
+  :meth:`LiveView.on_bus`), moved ages every 5 s (:data:`VIEW_VERDICT_EVERY_S`): the
+  as-built verdict, about 0.4 s of CPU each time and by far the view's largest cost,
+  takes the CPU the fleet leaves first;
 * the agents are other processes: what the view costs them is this process's CPU on
   the same cores, measured (``tools/bench/bench_live_view.py``).
 
@@ -140,6 +141,10 @@ SNAPSHOT_EVERY_S: Final = 1.0
 # SDK's backlog, a second, not by what the kernel would hold
 UNSENT_LIMIT_BYTES: Final = 16 * 1024
 VERDICT_NICE: Final = 10  # CFS weight 110 against a nice-0 task's 1024
+# the demo's view judges moved ages every 5 s, not every second: judged every second
+# (some link's mean age moves by 1 ms almost every second) its verdicts took 0.52-0.75
+# cores of a quiet 2-core machine
+VIEW_VERDICT_EVERY_S: Final = 5.0
 LINK_SHIFT_M: Final = 0.04  # a link's line, moved to its right: both directions show
 DYNAMIC_LIFETIME_S: Final = 2  # an entity not sent again for this long disappears
 _WORK_WINDOW: Final = 600  # ticks of the view's own timing kept for stats()
@@ -587,11 +592,12 @@ class LiveView:
     def on_bus(cls, cfg: FleetConfig, bus: Bus, host: str = DEFAULT_HOST,
                port: int = DEFAULT_PORT) -> LiveView:
         """A view with a monitor of its own on ``bus`` (open; the caller closes it), its
-        verdict thread niced (:data:`VERDICT_NICE`): in ``fleet demo`` it shares the
-        computer with the fleet, and the as-built verdict is ~0.4 s of CPU each time the
-        ages move."""
-        return cls(FleetMonitor(cfg, bus=bus, verdict_nice=VERDICT_NICE), host, port,
-                   owns_monitor=True)
+        verdict thread niced (:data:`VERDICT_NICE`) and judging moved ages every
+        :data:`VIEW_VERDICT_EVERY_S`: in ``fleet demo`` it shares the computer with the
+        fleet, and the as-built verdict is ~0.4 s of CPU each time the ages move."""
+        monitor = FleetMonitor(cfg, bus=bus, verdict_nice=VERDICT_NICE,
+                               verdict_every_s=VIEW_VERDICT_EVERY_S)
+        return cls(monitor, host, port, owns_monitor=True)
 
     # -- lifecycle ---------------------------------------------------------------------
 

@@ -183,6 +183,7 @@ class FleetMonitor:
         bus: Bus | None = None,
         clock: Callable[[], float] = time.monotonic,
         verdict_nice: int = 0,
+        verdict_every_s: float = VERDICT_EVERY_S,
     ) -> None:
         if (zconf is None) == (bus is None):
             raise ValueError("give a Zenoh config or an open bus, not both")
@@ -196,6 +197,9 @@ class FleetMonitor:
         # the verdict thread's niceness (fleet.ops.live_view sets it where the monitor
         # shares the fleet's computer: the verdict then takes only CPU the fleet leaves)
         self.verdict_nice = verdict_nice
+        # how often moved ages are judged again (the first verdict on measured ages comes
+        # at once): each is ~0.4 s of CPU for the physical experiment
+        self.verdict_every_s = verdict_every_s
         self.ids = cfg.robot_ids
         self.links = tuple((d.source, d.target) for d in cfg.directed_links())
         self.configured = {(d.source, d.target): d.delay for d in cfg.directed_links()}
@@ -402,8 +406,8 @@ class FleetMonitor:
             now = self._clock()
             with self._lock:
                 waiting = bool(self._verdict.unmeasured) or self._verdict.computed_mono is None
-            # every second, and at once when the last unmeasured link gets its delay
-            if now - last >= VERDICT_EVERY_S or (waiting and not self.measured_ages()[1]):
+            # every verdict_every_s, and at once when the last unmeasured link gets its delay
+            if now - last >= self.verdict_every_s or (waiting and not self.measured_ages()[1]):
                 last = now
                 try:
                     self.update_verdict()
