@@ -14,13 +14,29 @@ lost. Threads are daemons: a process that exits without stopping one does not ha
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import logging
+import sys
 import threading
 from collections.abc import Callable, Iterable
 from types import TracebackType
 from typing import Self
 
-__all__ = ["ThreadRunner", "stop_all"]
+__all__ = ["ThreadRunner", "name_native_thread", "stop_all"]
+
+_PR_SET_NAME = 15
+
+
+def name_native_thread(name: str) -> None:
+    """Give the calling thread ``name`` where the kernel shows it (``top -H``, ``ps -L``,
+    ``/proc/<pid>/task/<tid>/comm``; its first 15 bytes), so that a robot's CPU can be
+    told apart by thread: otherwise every thread Python starts is called after the
+    program. Linux only; elsewhere nothing."""
+    if not sys.platform.startswith("linux"):
+        return
+    with contextlib.suppress(Exception):
+        ctypes.CDLL(None).prctl(_PR_SET_NAME, name.encode(errors="replace")[:15] + b"\0")
 
 
 class ThreadRunner:
@@ -109,6 +125,7 @@ class ThreadRunner:
         self.join(timeout)
 
     def _main(self) -> None:
+        name_native_thread(self._thread_name)
         try:
             self._run()
         except BaseException as exc:  # handed to join(), the thread has no other outlet

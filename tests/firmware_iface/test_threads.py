@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import sys
 import threading
 import time
 
@@ -112,3 +115,27 @@ def test_a_runner_needs_something_to_run() -> None:
             self._stop.wait()
 
     Subclass("test-subclass").start().stop()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread names: Linux")
+def test_the_kernel_sees_the_threads_name() -> None:
+    """``top -H`` and /proc show a runner's thread by its name (15 bytes), not as the
+    program, so that a robot's CPU can be told apart by thread."""
+    started = threading.Event()
+
+    def comms() -> set[str]:
+        out = set()
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(OSError), open(f"/proc/self/task/{tid}/comm") as f:
+                out.add(f.read().strip())
+        return out
+
+    def run() -> None:
+        started.set()
+        runner.stop_event.wait(5)
+
+    runner = ThreadRunner("motor-rx /dev/ttyUSB0", run)
+    with runner:
+        assert started.wait(5)
+        assert "motor-rx /dev/t" in comms()
+    assert "motor-rx /dev/t" not in comms()
