@@ -64,6 +64,13 @@ def test_the_emulated_fleet_settles_below_the_margin_and_not_above(
     summary = json.loads(proc.stdout)
     judged = settling(read_truth(run_dir / "truth.jsonl"), WINDOW_S)
     print(f"x{share * margin:.3f}: {judged}; converged {summary.get('converged')}")
-    assert judged.decays is decays
+    # what the robots did, with the failure: once in CI the limit cycle at x1.15 fell from
+    # 0.373 to 0.223 m/s RMS in the last window (no steal, 0.67 cores busy), where two
+    # runs just after kept it (0.368 and 0.372), and its files were gone by then
+    evidence = {"machine": summary.get("machine"), **{
+        rid: {k: r.get(k) for k in ("state", "hold_reasons", "held_s", "guard_actions",
+                                     "safety_stops", "drops", "jitter_ms")}
+        for rid, r in summary.get("per_robot", {}).items()}}
+    assert judged.decays is decays, (judged, evidence)
     # below the margin the fleet also converges in the demo's sense; above it does not
     assert (proc.returncode == 0) is decays
