@@ -135,14 +135,15 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
     """A fleet test holds the run's lock file while it runs, set-up (a module's shared
     fleet too) and teardown included: exclusively if it judges timing, shared
     otherwise. Outermost hook: the wait comes before the test's timeout starts."""
-    if not os.environ.get("PYTEST_XDIST_WORKER") or _compute_only(item):
+    if _compute_only(item):
+        # a fleet test's attempts read it themselves (pytest_runtest_protocol_again_under_steal)
         item.stash[_CPU_AT_START] = _cpu_jiffies()
+    if not os.environ.get("PYTEST_XDIST_WORKER") or _compute_only(item):
         yield
         return
     mode = fcntl.LOCK_EX if _judges_timing(item) else fcntl.LOCK_SH
     with open(_lock_path(item.config), "a+b") as lock:
         fcntl.flock(lock, mode)
-        item.stash[_CPU_AT_START] = _cpu_jiffies()
         try:
             yield
         finally:
