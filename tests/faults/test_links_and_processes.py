@@ -63,6 +63,11 @@ def _cut(run: FaultRun, seconds: float) -> Step:
     time.sleep(seconds)
     run.netem({"cmd": "restore", "link": CUT_LINK})
     step.cleared = wall()
+    # Held robots stand still in formation, so the truth can count as converged before
+    # they drive again (seen in CI after the 12 s cut: the run then stopped with r1 and
+    # r2 still held, their sessions just back): wait for them to drive first.
+    step.data["all_driving"] = wait_for(lambda: run.all_driving(step.cleared), 40.0,
+                                        poll_s=0.2)
     step.data["converged_at"] = run.wait_converged(step.cleared, 25.0)
     step.data["ended"] = wall()
     return step
@@ -332,7 +337,9 @@ def test_a_killed_agent_is_seen_gone_within_a_second_and_rejoins(
                           step.injected)
         assert line is not None, robot
         seen[robot] = line[0] - step.injected
-        holds = ticks[robot].holds(step.injected, restarted + 10.0)
+        # never into the next step (a fast re-convergence puts the lease cut's hold
+        # within 10 s of the restart)
+        holds = ticks[robot].holds(step.injected, min(restarted + 10.0, step.data["ended"]))
         assert holds and holds[0].reasons[0] == f"neighbour_gone:{KILLED}", (robot, holds)
         assert holds[0].start - step.injected < 1.0, holds[0]
         assert holds[-1].resumed is not None, (robot, holds)
