@@ -20,7 +20,8 @@ moves by ``v^H dW Y / D`` to first order, a gather per piece.
 The walk of one draw and zeta:
 
 1. At scale 1 (the configured delays: the verdict reports their radius anyway) the whole
-   spectrum is taken densely, on the monodromy of the live slots as ``asbuilt`` does.
+   spectrum is taken densely, on the period map (:mod:`fleet.analysis.period_map`: the
+   monodromy's non-zero eigenvalues on fewer states).
    Tracked: the roots off the consensus modes with modulus at least ``TRACK_MIN``, none
    within ``NEAR_ONE`` of 1 (the common velocity's mode, exactly 1 or moved by the clock
    sync's error in proportion to the scale, so of one sign at every scale) and none
@@ -46,7 +47,7 @@ the prune) does not leave the unit disk and come back in between two whole spect
 check before the margin catches one that leaves and stays out. On the fleets ``asbuilt``
 finishes, verdicts agree to the last digit of the margin
 (``tests/analysis/test_asbuilt_sparse.py``, ``tools/bench/bench_asbuilt_large.py``).
-The whole spectrum stays dense: a fleet whose live slots exceed ``DENSE_GLOBAL`` states
+The whole spectrum stays dense: a fleet whose period map exceeds ``DENSE_GLOBAL`` states
 (about 100 robots at the delays of the bench fleets) is refused with AnalysisError.
 """
 
@@ -75,6 +76,7 @@ from fleet.analysis.asbuilt import (
     with_timing,
 )
 from fleet.analysis.loop_model import LoopPlant, ntp_clock_errors
+from fleet.analysis.period_map import period_map
 from fleet.analysis.stability import one_blas_thread
 from fleet.analysis.tick_model import (
     CharMatrix,
@@ -87,7 +89,6 @@ from fleet.analysis.tick_model import (
     lifted,
     pencil,
     robot_blocks,
-    sparse_steps,
 )
 from fleet.analysis.tick_roots import Root, changes, first_order, predict, predict_path, refine
 from fleet.analysis.topology import Topology
@@ -153,17 +154,18 @@ class _Draw:
                          scales, self.k1, self.k2, zeta, self.self_delay, self.k3)
 
     def spectrum(self, law: Law) -> tuple[ComplexArray, LoopRadius]:
-        """Every eigenvalue of the monodromy (live slots) off the consensus subspace, by
-        ``asbuilt``'s rules, and the verdict on them (AnalysisError above DENSE_GLOBAL
-        states)."""
-        st = sparse_steps(self.blocks, law)
-        if st.size > DENSE_GLOBAL:
+        """Every non-zero eigenvalue of the monodromy off the consensus subspace, by
+        ``asbuilt``'s rules, taken on the period map (the same ones, on fewer states),
+        and the verdict on them (AnalysisError above DENSE_GLOBAL states)."""
+        pm = period_map(char_matrix(self.lift, law), self.blocks.pos)
+        if pm.size > DENSE_GLOBAL:
             raise AnalysisError(
                 f"the as-built verdict of {self.topo.n} robots needs whole spectra of "
-                f"{st.size} states (robots and delay lines), above the {DENSE_GLOBAL} "
-                "this analysis takes; judge the fleet with --plant ideal, or a part of it")
+                f"{pm.size} states (robots and the reads owed from earlier periods), above "
+                f"the {DENSE_GLOBAL} this analysis takes; judge the fleet with --plant "
+                "ideal, or a part of it")
         eigs: ComplexArray = np.linalg.eigvals(
-            _live(_quotient(st.monodromy(), st.translation))).astype(complex)
+            _live(_quotient(pm.matrix, pm.translation))).astype(complex)
         if self.neutral and eigs.size:
             k = int(np.argmin(np.abs(eigs - 1.0)))
             if abs(eigs[k] - 1.0) < UNIT_TOL:
