@@ -50,10 +50,10 @@ def plant_report(cfg: FleetConfig, model: PlantModel) -> dict[str, Any]:
 
 
 def _as_built_delays(cfg: FleetConfig, topo: Topology, ideal_margin: float,
-                     margin_cap: float | None) -> dict[str, Any]:
+                     margin_cap: float | None, workers: int) -> dict[str, Any]:
     from fleet.analysis.asbuilt_sparse import fleet_config_verdict as config_verdict
 
-    v = config_verdict(cfg, topo, ideal_margin, margin_cap)
+    v = config_verdict(cfg, topo, ideal_margin, margin_cap, workers)
     return {
         "model": "as_built",
         "stable": v.stable,
@@ -74,12 +74,14 @@ def _as_built_delays(cfg: FleetConfig, topo: Topology, ideal_margin: float,
 
 def analyze(
     cfg: FleetConfig, topo: Topology | None = None, plant: PlantModel = "as_built",
-    margin_cap: float | None = None,
+    margin_cap: float | None = None, workers: int = 1,
 ) -> dict[str, Any]:
     """The analysis report of docs/reference.md (``fleet analyze --json``).
     ``margin_cap``: the as-built margin is searched no further than this delay scale
     (then reported as it, ``capped``): for a caller that only acts on the verdict and a
-    margin up to there (the agents' arming), the search above costs the most."""
+    margin up to there (the agents' arming), the search above costs the most.
+    ``workers``: processes the as-built verdict of a large fleet may use (the same
+    verdict with any count); 1 for a caller beside a running fleet."""
     topo = topo or Topology.from_config(cfg)
     k1, k2, k3 = cfg.gains.k1, cfg.gains.k2, cfg.gains.k3
     z_lo, z_hi = cfg.fleet.noise_floor, cfg.fleet.noise_bound
@@ -157,7 +159,7 @@ def analyze(
         }
         report["paper_agrees"] = report["paper_verdict"] == v.stable
         report["delays"] = (
-            _as_built_delays(cfg, topo, v.delay_scale_margin, margin_cap)
+            _as_built_delays(cfg, topo, v.delay_scale_margin, margin_cap, workers)
             if plant == "as_built"
             else report["ideal"]
         )

@@ -461,51 +461,146 @@ def asbuilt_verdict(
     draws: int = 6,
     scale_cap: float = 20.0,
     k3: float = 0.0,
+    workers: int = 1,
 ) -> AsBuiltVerdict:
-    """:func:`fleet.analysis.asbuilt.asbuilt_verdict`, judged as the module doc says."""
+    """:func:`fleet.analysis.asbuilt.asbuilt_verdict`, judged as the module doc says.
+
+    The draws are walked in :data:`CHAINS` chains (every other draw), each stopping its
+    walks at the least margin of its own chain so far; the verdict is then put together
+    as ``asbuilt``'s one chain would have found it (:func:`_as_one_chain`), so it does
+    not depend on ``workers``: with 2 or more, the second chain runs in a child
+    process beside the first."""
+    candidates = [timing] if timing is not None else timing_draws(topo.n, plants[0].period_s,
+                                                                 draws)
+    job = _Job(topo, k1, k2, zeta_range, tuple(plants), self_delay, scale_cap, k3,
+               timing is not None)
+    chains = [list(enumerate(candidates))[c::CHAINS] for c in range(CHAINS)]
+    chains = [c for c in chains if c]
+    if workers >= 2 and len(chains) >= 2:
+        judged = _in_parallel(job, chains)
+    else:
+        judged = [w for chain in chains for w in _walk_chain(job, chain)]
+    return _as_one_chain(judged, candidates, zeta_range, scale_cap, timing is not None)
+
+
+# The draws are walked in this many chains (asbuilt_verdict); two, for the two cores of
+# the machines the fleet is run from.
+CHAINS = 2
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What every chain walks: the fleet, its gains and plants, and where walks end."""
+
+    topo: Topology
+    k1: float
+    k2: float
+    zeta_range: tuple[float, float]
+    plants: tuple[LoopPlant, ...]
+    self_delay: str
+    scale_cap: float
+    k3: float
+    fixed: bool  # one given timing: no walk stops at another's margin
+
+
+@dataclass(frozen=True)
+class _Judged:
+    """One draw at one zeta: the radius at the configured delays, and the margin its
+    walk found below its cap (inf: none) with the frequency lost there."""
+
+    draw: int
+    zeta_index: int
+    zeta: float
+    now: LoopRadius
+    margin: float
+    frequency: float
+
+
+def _walk_chain(job: _Job, chain: Sequence[tuple[int, TimingDraw]]) -> list[_Judged]:
+    """Walk a chain's draws in order, each draw's zetas from the largest (whose margin
+    is the least, as a rule: the walks after it stop early). A walk stops a hair
+    (:data:`TIE`) past the least margin of the chain's earlier draws and of its own
+    draw so far, so that it still finds a margin equal to it (:func:`_as_one_chain`
+    needs the ties)."""
     with one_blas_thread():
-        return _asbuilt_verdict(topo, k1, k2, zeta_range, plants, self_delay, timing,
-                                draws, scale_cap, k3)
+        out: list[_Judged] = []
+        best = math.inf
+        s_max = max(1.0, job.scale_cap)
+        zetas = _zetas(*job.zeta_range)
+        for index, draw in chain:
+            d = _Draw(job.topo, job.k1, job.k2, job.plants, draw, job.self_delay, job.k3)
+            for zi in reversed(range(len(zetas))):
+                zeta = zetas[zi]
+                walk = _Walk(d, zeta)
+                deepest = d.law([s_max], zeta).back.max(initial=0)
+                now = walk.start(d.law([1.0], zeta), int(deepest) + 2)
+                cap = job.scale_cap if job.fixed else min(job.scale_cap, best * (1.0 + TIE))
+                res = walk.margin(min(cap, s_max), 1.0)
+                best = min(best, res.scale)
+                out.append(_Judged(index, zi, zeta, now, res.scale,
+                                   res.at.frequency if res.at is not None else 0.0))
+        return out
 
 
-def _asbuilt_verdict(topo: Topology, k1: float, k2: float, zeta_range: tuple[float, float],
-                     plants: Sequence[LoopPlant], self_delay: str, timing: TimingDraw | None,
-                     draws: int, scale_cap: float, k3: float) -> AsBuiltVerdict:
-    T = plants[0].period_s
-    candidates = [timing] if timing is not None else timing_draws(topo.n, T, draws)
+# A walk's cap lies this far (relative) past the least margin it knows of (_walk_chain).
+TIE = 1e-6
+
+
+def _in_parallel(job: _Job, chains: list[list[tuple[int, TimingDraw]]]) -> list[_Judged]:
+    """Every chain but the first in a forked child process each, the first here; one
+    after the other where processes cannot be forked (a spawned child would import the
+    caller's main module again, which a script without a main guard does not allow)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    if "fork" not in mp.get_all_start_methods():
+        return [w for chain in chains for w in _walk_chain(job, chain)]
+    with ProcessPoolExecutor(max_workers=len(chains) - 1,
+                             mp_context=mp.get_context("fork")) as pool:
+        others = [pool.submit(_walk_chain, job, chain) for chain in chains[1:]]
+        mine = _walk_chain(job, chains[0])
+        return mine + [w for f in others for w in f.result()]
+
+
+def _as_one_chain(judged: list[_Judged], candidates: Sequence[TimingDraw],
+                  zeta_range: tuple[float, float], scale_cap: float, fixed: bool
+                  ) -> AsBuiltVerdict:
+    """The verdict of ``asbuilt``'s walk: one chain over every draw in order, each
+    draw's zetas from the least, every walk stopped at the least margin before it.
+
+    A walk stopped at a cap is the same walk as one stopped higher, cut short: it finds
+    the same margin when that lies below the lower cap, and none otherwise. So a walk
+    whose cap was at least the one chain's gives what the one chain's would. A walk
+    whose cap was lower and found none stopped past a margin of its own draw (a larger
+    zeta's, walked first): its own margin lies above that one, so it can be neither its
+    draw's least nor the verdict's, and counts as none."""
     worst_now: tuple[LoopRadius, float, str] | None = None
     margin_best: tuple[float, float, str] = (math.inf, zeta_range[0], candidates[0].name)
     frequency = 0.0
-    per_draw: list[float] = []
-    s_max = max(1.0, scale_cap)
-    for draw in candidates:
-        d = _Draw(topo, k1, k2, plants, draw, self_delay, k3)
-        draw_margin = math.inf
-        for zeta in _zetas(*zeta_range):
-            walk = _Walk(d, zeta)
-            deepest = d.law([s_max], zeta).back.max(initial=0)
-            now = walk.start(d.law([1.0], zeta), int(deepest) + 2)
-            if worst_now is None or now.radius > worst_now[0].radius:
-                worst_now = (now, zeta, draw.name)
-            cap = min(scale_cap, margin_best[0]) if timing is None else scale_cap
-            res = walk.margin(min(cap, s_max), 1.0)
-            draw_margin = min(draw_margin, res.scale)
-            if res.scale < margin_best[0]:
-                margin_best = (res.scale, zeta, draw.name)
-                frequency = res.at.frequency if res.at is not None else 0.0
-        per_draw.append(draw_margin)
+    per_draw = [math.inf] * len(candidates)
+    for w in sorted(judged, key=lambda j: (j.draw, j.zeta_index)):
+        name = candidates[w.draw].name
+        if worst_now is None or w.now.radius > worst_now[0].radius:
+            worst_now = (w.now, w.zeta, name)
+        cap = scale_cap if fixed else min(scale_cap, margin_best[0])
+        margin = w.margin if w.margin < cap else math.inf
+        per_draw[w.draw] = min(per_draw[w.draw], margin)
+        if margin < margin_best[0]:
+            margin_best = (margin, w.zeta, name)
+            frequency = w.frequency
     return verdict_of(worst_now, per_draw, margin_best, frequency, scale_cap, len(candidates))
 
 
 def config_verdict(cfg: FleetConfig, topo: Topology | None = None,
                    ideal_margin: float = math.inf,
-                   margin_cap: float | None = None) -> AsBuiltVerdict:
+                   margin_cap: float | None = None, workers: int = 1) -> AsBuiltVerdict:
     """:func:`fleet.analysis.asbuilt.config_verdict` on this module's walk."""
     topo = topo or Topology.from_config(cfg)
     cap = _cap(ideal_margin, margin_cap)
     return asbuilt_verdict(
         topo, cfg.gains.k1, cfg.gains.k2, (cfg.fleet.noise_floor, cfg.fleet.noise_bound),
         plants_of(cfg), cfg.fleet.self_delay, scale_cap=cap, k3=cfg.gains.k3,
+        workers=workers,
     )
 
 
@@ -517,13 +612,14 @@ SPARSE_FROM_ROBOTS = 5
 
 def fleet_config_verdict(cfg: FleetConfig, topo: Topology | None = None,
                          ideal_margin: float = math.inf,
-                         margin_cap: float | None = None) -> AsBuiltVerdict:
+                         margin_cap: float | None = None, workers: int = 1) -> AsBuiltVerdict:
     """The as-built verdict on ``cfg``'s delays by the walk that suits its size: this
-    module's from :data:`SPARSE_FROM_ROBOTS` robots, :mod:`fleet.analysis.asbuilt`'s
-    below. Both give the same verdict (tests/analysis/test_asbuilt_sparse.py)."""
+    module's from :data:`SPARSE_FROM_ROBOTS` robots (``workers`` processes at most),
+    :mod:`fleet.analysis.asbuilt`'s below. Both give the same verdict
+    (tests/analysis/test_asbuilt_sparse.py)."""
     from fleet.analysis import asbuilt
 
     topo = topo or Topology.from_config(cfg)
     if topo.n >= SPARSE_FROM_ROBOTS:
-        return config_verdict(cfg, topo, ideal_margin, margin_cap)
+        return config_verdict(cfg, topo, ideal_margin, margin_cap, workers)
     return asbuilt.config_verdict(cfg, topo, ideal_margin, margin_cap)

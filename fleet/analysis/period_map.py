@@ -32,6 +32,7 @@ are the same, with their multiplicities; only the count of zeros differs
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from fleet.analysis.tick_model import CharMatrix
@@ -62,36 +63,36 @@ def period_map(cm: CharMatrix, positions: FloatArray) -> PeriodMap:
     n, r, P = lift.n, lift.Abar.shape[1], lift.ticks
     nx, nu, ny = n * r, n * P, 2 * n * P
     Q = int(-cm.power.min(initial=0))
-    # the reads q periods back, W[q] (n P x 2 n P)
-    W = np.zeros((Q + 1, nu, ny))
-    np.add.at(W, (-cm.power, cm.row, cm.src * 2 * P + cm.out), cm.weight)
-    # the robots' lifted maps, block diagonal
-    A = _blockdiag(lift.Abar)
-    B = _blockdiag(lift.Bbar)
-    C = _blockdiag(lift.Cbar)
-    D = _blockdiag(lift.Dbar)
+    # the reads q periods back, W[q] (n P x 2 n P), a few per cent full
+    cols = cm.src * 2 * P + cm.out
+    W = [sp.csr_matrix((cm.weight[cm.power == -q], (cm.row[cm.power == -q],
+                                                    cols[cm.power == -q])), shape=(nu, ny))
+         for q in range(Q + 1)]
     # the inputs each V_q reaches: those with a read q or more periods back
-    reach = np.cumsum(np.abs(W[::-1]), axis=0)[::-1]  # reach[q] = sum over q' >= q
-    rows = [np.flatnonzero(reach[q].any(axis=1)) for q in range(1, Q + 1)]
+    reads = np.zeros((Q + 2, nu), dtype=bool)
+    for q in range(Q, 0, -1):
+        reads[q] = reads[q + 1] | (np.diff(W[q].indptr) > 0)
+    rows = [np.flatnonzero(reads[q]) for q in range(1, Q + 1)]
     sizes = [len(x) for x in rows]
     off = np.concatenate([[nx], nx + np.cumsum(sizes)]).astype(np.int64)
     N = int(off[-1])
-    # U = Kx X + Kv V_1
-    G = np.linalg.solve(np.eye(nu) - W[0] @ D, np.eye(nu))
-    Kx = G @ (W[0] @ C)
-    Kv = G[:, rows[0]] if Q else np.zeros((nu, 0))
-    Yx = C + D @ Kx
-    Yv = D @ Kv
-    M = np.zeros((N, N))
     v1 = slice(nx, nx + (sizes[0] if Q else 0))
-    M[:nx, :nx] = A + B @ Kx
-    M[:nx, v1] = B @ Kv
+    # U = Kx X + Kv V_1 = (I - W_0 Dbar)^-1 [W_0 Cbar | the inputs of V_1]
+    rhs = np.zeros((nu, nx + (sizes[0] if Q else 0)))
+    rhs[:, :nx] = W[0] @ _blockdiag(lift.Cbar)
+    if Q:
+        rhs[rows[0], nx + np.arange(sizes[0])] = 1.0
+    K = np.linalg.solve(np.eye(nu) - W[0] @ _blockdiag(lift.Dbar), rhs)  # [Kx | Kv]
+    # Y = Cbar X + Dbar U (n 2P x (X, V_1))
+    Y = _blocks_times(lift.Dbar, K)
+    Y[:, :nx] += _blockdiag(lift.Cbar)
+    M = np.zeros((N, N))
+    M[:nx, :v1.stop] = _blocks_times(lift.Bbar, K)
+    M[:nx, :nx] += _blockdiag(lift.Abar)
     for q in range(1, Q + 1):
         rq = rows[q - 1]
         here = slice(int(off[q - 1]), int(off[q]))
-        Wq = W[q][rq]
-        M[here, :nx] = Wq @ Yx
-        M[here, v1] = Wq @ Yv
+        M[here, :v1.stop] = W[q][rq] @ Y
         if q < Q:
             # V_{q+1} adds into V_q' on its own inputs (a subset of V_q's)
             nxt = rows[q]
@@ -106,10 +107,17 @@ def period_map(cm: CharMatrix, positions: FloatArray) -> PeriodMap:
     return PeriodMap(M, e)
 
 
-def _owed(W: FloatArray, q: int, rows: IntArray, eY: FloatArray) -> FloatArray:
+def _owed(W: list[sp.csr_matrix], q: int, rows: IntArray, eY: FloatArray) -> FloatArray:
     """What a constant output ``eY`` leaves owed in ``V_q``: sum over q' >= q of
     ``W_q' eY``."""
-    out: FloatArray = W[q:, rows].sum(axis=0) @ eY
+    out: FloatArray = sum((W[k] @ eY for k in range(q, len(W))), np.zeros(W[0].shape[0]))
+    return out[rows]
+
+
+def _blocks_times(blocks: FloatArray, X: FloatArray) -> FloatArray:
+    """The block-diagonal matrix of ``blocks`` (n, a, b) times ``X``: (n b, m) -> (n a, m)."""
+    n, a, b = blocks.shape
+    out: FloatArray = np.matmul(blocks, X.reshape(n, b, X.shape[1])).reshape(n * a, X.shape[1])
     return out
 
 

@@ -181,8 +181,11 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     # machinery is not worth importing for that.
     show = not args.json and err.is_terminal
     plant: Literal["as_built", "ideal"] = "ideal" if args.plant == "ideal" else "as_built"
+    from fleet.ops.launch import machine_cores
+
     with err.status("analysing", spinner="dots") if show else nullcontext():
-        report = analyze(cfg, plant=plant)
+        # every core: nothing else of the fleet's runs in this command
+        report = analyze(cfg, plant=plant, workers=machine_cores())
     suggestion = None
     if args.suggest and report["spanning_tree"]:
         from fleet.analysis.gain_design import suggest_gains

@@ -5,7 +5,7 @@ the same monodromy from the per-robot assembly, the same multipliers as roots of
 small characteristic matrix, a first-order step whose error is as small as the walk
 assumes, and the same verdict (radius, margin, the draw and zeta that set them) on the
 physical experiment, a ring and a digraph, with and without the estimator, with and
-without the velocity damping.
+without the velocity damping, and with its second chain of draws in a child process.
 """
 
 from __future__ import annotations
@@ -177,7 +177,10 @@ def test_a_ring_gets_the_same_verdict(plant: LoopPlant, self_delay: str, k3: flo
     topo = _ring(6, 0.1)
     args = (topo, 1.0, 1.4, (1.0, 2.0), (plant,) * topo.n, self_delay)
     kw = {"draws": 4, "scale_cap": 2.0, "k3": k3}
-    _same(asbuilt_sparse.asbuilt_verdict(*args, **kw), asbuilt.asbuilt_verdict(*args, **kw))
+    new = asbuilt_sparse.asbuilt_verdict(*args, **kw)
+    _same(new, asbuilt.asbuilt_verdict(*args, **kw))
+    # the second chain of draws in a child process: the very same verdict
+    assert asbuilt_sparse.asbuilt_verdict(*args, **kw, workers=2) == new
 
 
 @pytest.mark.timeout(60)
@@ -205,3 +208,4 @@ def test_a_fleet_unstable_at_its_delays_gets_the_same_verdict() -> None:
     new = asbuilt_sparse.asbuilt_verdict(*args, **kw)
     _same(new, asbuilt.asbuilt_verdict(*args, **kw))
     assert not new.stable and new.delay_scale_margin < 1.0
+    assert asbuilt_sparse.asbuilt_verdict(*args, **kw, workers=2) == new

@@ -1,7 +1,7 @@
 """Benchmark: the as-built verdict for large fleets, the tick-domain walk against the dense one.
 
     python tools/bench/bench_asbuilt_large.py [--robots 10 25 50] [--ring 1000]
-        [--repeat 3] [--old-max 25] [--k3 K] [--json OUT]
+        [--repeat 3] [--old-max 25] [--k3 K] [--workers 1 2] [--json OUT]
 
 Times :func:`fleet.analysis.asbuilt_sparse.asbuilt_verdict` (new) and
 :func:`fleet.analysis.asbuilt.asbuilt_verdict` (old, for fleets of at most ``--old-max``
@@ -12,8 +12,10 @@ link's delay one of 4 classes between 20 and 80 ms, k2 = 1.4, k1 = min(1, half o
 k2 = 1.4, zeta in [1, 2]), every robot at 50 Hz with the config's default plant (50 ms
 lag, the Kalman filter with 10 Hz fixes) and ``k3`` as ``fleet analyze`` takes it. The
 walk ends where ``config_verdict`` ends it, a quarter past the continuous model's
-margin (computed first, untimed). Prints min / median per fleet and side, the margins
-and whether old and new agree. Targets: 50 robots under 5 s, a ring of 1000 under 30 s.
+margin (computed first, untimed). The new walk is timed with each ``--workers`` count
+(processes, as ``fleet analyze`` takes one per core up to 2), and its verdicts must be
+the same whatever the count. Prints min / median per fleet and side, the margins and
+whether old and new agree. Targets: 50 robots under 5 s, a ring of 1000 under 30 s.
 """
 
 from __future__ import annotations
@@ -93,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="timed runs of the dense walk (minutes each at 25 robots)")
     p.add_argument("--k3", type=float, default=K3_DEFAULT,
                    help="the law's velocity damping (fleet analyze's default)")
+    p.add_argument("--workers", type=int, nargs="+", default=[1, 2],
+                   help="processes for the new walk, each count timed")
     p.add_argument("--json", metavar="OUT", help="write the rows here")
     args = p.parse_args(argv)
     rows = []
@@ -102,19 +106,29 @@ def main(argv: list[str] | None = None) -> int:
     for name, n in plan:
         topo, k1, cap = _fleet(name, n, args.k3)
         call = (topo, k1, 1.4, ZETA, (PLANT,) * n, "matched")
-        kw = {"scale_cap": cap, "k3": args.k3}
+        kw: dict[str, Any] = {"scale_cap": cap, "k3": args.k3}
+        timed: dict[int, tuple[list[float], Any]] = {}
         try:
-            new_times, new = _time(lambda: asbuilt_sparse.asbuilt_verdict(*call, **kw),  # noqa: B023
-                                   args.repeat)
+            for w in args.workers:
+                timed[w] = _time(
+                    lambda: asbuilt_sparse.asbuilt_verdict(*call, **kw, workers=w),  # noqa: B023
+                    args.repeat)
         except AnalysisError as exc:
             print(f"{name:>9} {n:>6} {'':>6} {'':>9} {'new':>4}  refused: {exc}", flush=True)
             rows.append({"fleet": name, "robots": n, "refused": str(exc)})
             continue
+        verdicts = [v for _, v in timed.values()]
+        if any(v != verdicts[0] for v in verdicts[1:]):
+            print(f"{name:>9} {n:>6}  the verdict changed with the worker count: {verdicts}")
+            return 1
+        new_times, new = timed[args.workers[0]]
         row: dict[str, Any] = {
             "fleet": name, "robots": n, "states": new.states, "cap": cap,
             "margin": new.delay_scale_margin, "radius": new.radius,
             "new_min_s": min(new_times), "new_median_s": statistics.median(new_times),
             "new_runs": len(new_times),
+            "by_workers": {str(w): {"min_s": min(t), "median_s": statistics.median(t)}
+                           for w, (t, _) in timed.items()},
         }
         agree = ""
         if n <= args.old_max:
@@ -133,9 +147,10 @@ def main(argv: list[str] | None = None) -> int:
                        old_radius=old.radius, agree=same)
             print(f"{name:>9} {n:>6} {old.states:>6} {old.delay_scale_margin:>9.5f} {'old':>4} "
                   f"{min(old_times):>8.2f} {statistics.median(old_times):>9.2f}")
-        print(f"{name:>9} {n:>6} {new.states:>6} {new.delay_scale_margin:>9.5f} {'new':>4} "
-              f"{min(new_times):>8.2f} {statistics.median(new_times):>9.2f}  {agree}",
-              flush=True)
+        for w, (times, _) in timed.items():
+            print(f"{name:>9} {n:>6} {new.states:>6} {new.delay_scale_margin:>9.5f} "
+                  f"{'new':>4} {min(times):>8.2f} {statistics.median(times):>9.2f}  "
+                  f"{agree or '-'}  workers {w}", flush=True)
         rows.append(row)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
