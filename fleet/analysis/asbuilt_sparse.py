@@ -48,7 +48,8 @@ check before the margin catches one that leaves and stays out. On the fleets ``a
 finishes, verdicts agree to the last digit of the margin
 (``tests/analysis/test_asbuilt_sparse.py``, ``tools/bench/bench_asbuilt_large.py``).
 The whole spectrum stays dense: a fleet whose period map exceeds ``DENSE_GLOBAL`` states
-(about 100 robots at the delays of the bench fleets) is refused with AnalysisError.
+(a ring of 200 robots at 50 Hz is within, one of 1000 has 12,000) is refused with
+AnalysisError.
 """
 
 from __future__ import annotations
@@ -119,8 +120,8 @@ POLE_NEAR = 1e-2
 REFRESH = 0.75
 # The first-order error is taken as at most SECOND reach^2 / gap (module doc).
 SECOND = 8.0
-# The whole spectrum is taken densely (measured, one core: 0.4 s at 900 states, 5 s
-# at 1700); above this many states the verdict is refused (module doc).
+# The whole spectrum is taken densely (measured, one core: 0.1 s at 590 states, 0.3 s
+# at 860); above this many states the verdict is refused (module doc).
 DENSE_GLOBAL = 3000
 # Pieces predicted per call.
 BLOCK = 64
