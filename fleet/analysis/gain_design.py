@@ -91,11 +91,11 @@ def evaluate(topo: Topology, cfg: FleetConfig, k1: float, k2: float) -> Candidat
     return Candidate(k1, k2, margin, _decay(topo, cfg, k1, k2))
 
 
-def _as_built(topo: Topology, cfg: FleetConfig, c: Candidate) -> Candidate:
+def _as_built(topo: Topology, cfg: FleetConfig, c: Candidate, workers: int) -> Candidate:
     """``c`` with its margin on the loop as built (the continuous one kept beside it)."""
     from fleet.analysis.asbuilt_sparse import fleet_config_verdict as config_verdict
 
-    v = config_verdict(cfg.with_gains(c.k1, c.k2), topo, c.margin)
+    v = config_verdict(cfg.with_gains(c.k1, c.k2), topo, c.margin, workers=workers)
     margin = math.inf if v.capped else v.delay_scale_margin
     return replace(c, margin=margin, ideal_margin=c.margin)
 
@@ -112,8 +112,10 @@ def suggest_gains(
     peak_speed: Callable[[FleetConfig], float] | None = None,
     grid: int = 9,
     plant: Literal["as_built", "ideal"] = "as_built",
+    workers: int = 1,
 ) -> Suggestion:
-    """Search (k1, k2) as described in the module docstring.
+    """Search (k1, k2) as described in the module docstring (``workers``: processes each
+    as-built verdict may use, as :func:`fleet.analysis.analyze.analyze` takes them).
 
     ``peak_speed(cfg)`` simulates a transient and returns the largest robot speed; the
     CLI passes one built on :mod:`fleet.analysis.sim`. Without it the speed limit is not
@@ -144,8 +146,9 @@ def suggest_gains(
             ranked.append(Candidate(float(k1), float(k2), margin, decay))
     ranked.sort(key=_rank)
     if plant == "as_built":
-        current = _as_built(topo, cfg, current)
-        ranked = sorted((_as_built(topo, cfg, c) for c in ranked[:SHORTLIST]), key=_rank)
+        current = _as_built(topo, cfg, current, workers)
+        ranked = sorted((_as_built(topo, cfg, c, workers) for c in ranked[:SHORTLIST]),
+                        key=_rank)
     best: Candidate | None = None
     for cand in ranked[:8]:
         if peak_speed is None:

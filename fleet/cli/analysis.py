@@ -198,6 +198,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
                 else cfg.safety.max_speed,
                 peak_speed=peak_speed_sim,
                 plant=plant,
+                workers=machine_cores(),
             )
         report["suggested_gains"] = suggestion_json(suggestion)
         if args.write is not None:
