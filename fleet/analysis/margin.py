@@ -64,12 +64,15 @@ def analyze_measured(
     kind: DelayInput,
     plant: PlantModel = "as_built",
     margin_cap: float | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """The full ``fleet analyze`` report of ``cfg`` with each measured link's delay
     replaced by its transport delay (:func:`transport_delays`); ``delay_input`` says
-    which measurement it was, ``link_delays`` holds the delays judged."""
+    which measurement it was, ``link_delays`` holds the delays judged (``workers``: as
+    :func:`fleet.analysis.analyze.analyze` takes them)."""
     delays = transport_delays(cfg, measured, kind)
-    report = analyze(with_delays(cfg, delays), plant=plant, margin_cap=margin_cap)
+    report = analyze(with_delays(cfg, delays), plant=plant, margin_cap=margin_cap,
+                     workers=workers)
     report["delay_input"] = kind
     report["link_delays"] = [
         {"from": src, "to": dst, "delay_s": round(d, 6)} for (src, dst), d in delays.items()

@@ -16,6 +16,7 @@ uses it only where its error cannot change a verdict, and refines with :func:`re
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,7 +63,11 @@ class _Factor:
         self.dense = system.dim <= DENSE_F
         if self.dense:
             F, dF, H = system.dense(mu)
-            self.lu = sla.lu_factor(F, check_finite=False)
+            with warnings.catch_warnings():
+                # F is singular at a root, to the last digit at times: that is no fault
+                # (the solves then give the null vector, which is what Newton wants)
+                warnings.simplefilter("ignore", sla.LinAlgWarning)
+                self.lu = sla.lu_factor(F, check_finite=False)
             self.dF = dF
         else:
             Fs, dFs, H = system.sparse(mu)

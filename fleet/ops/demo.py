@@ -53,7 +53,7 @@ from fleet.config import FleetConfig
 from fleet.errors import FleetError
 from fleet.net.bus import Bus
 from fleet.net.messages import State
-from fleet.ops.launch import STOP_TIMEOUT_S, LocalFleet
+from fleet.ops.launch import STOP_TIMEOUT_S, LocalFleet, machine_cores
 from fleet.ops.why import (
     LagWatch,
     agent_log_text,
@@ -623,13 +623,15 @@ def _verdict_for(
 ) -> dict[str, Any] | None:
     """``fleet analyze``'s ``delays`` verdict with each link's delay replaced by the one
     its receiver's ages at use give (:mod:`fleet.analysis.margin`; links without a
-    measurement keep their configured delay)."""
+    measurement keep their configured delay). The fleet has stopped by then: the
+    verdict takes every core."""
     from fleet.analysis.margin import VERDICT_KEYS, analyze_measured
 
     if not ages:
         return None
     try:
-        verdict = analyze_measured(cfg, ages, "age_at_use").get("delays")
+        verdict = analyze_measured(cfg, ages, "age_at_use",
+                                   workers=machine_cores()).get("delays")
     except FleetError:
         return None
     if not isinstance(verdict, dict):
