@@ -22,7 +22,7 @@ from collections.abc import Iterator, Sequence
 from fleet.errors import FleetError
 from fleet.runtime.agent import Agent
 from fleet.runtime.loop import DIAG_PERIOD_S, ControlLoop
-from fleet.runtime.realtime import make_process_realtime
+from fleet.runtime.realtime import make_process_realtime, make_thread_normal
 
 __all__ = ["NO_ROBOT", "RobotTag", "current_robot", "run_together"]
 
@@ -96,6 +96,65 @@ def _opened(agent: Agent, stop: threading.Event) -> Iterator[ControlLoop]:
                 _thread_robot.pop(ident, None)
 
 
+class _Entered:
+    """The agents opened so far, for :func:`_closed_together` to close."""
+
+    def __init__(self) -> None:
+        self.managers: list[contextlib.AbstractContextManager[ControlLoop]] = []
+
+    def enter(self, cm: contextlib.AbstractContextManager[ControlLoop]) -> ControlLoop:
+        loop = cm.__enter__()
+        self.managers.append(cm)
+        return loop
+
+
+@contextlib.contextmanager
+def _closed_together(realtime: bool) -> Iterator[_Entered]:
+    """Open agents one after the other; close them all at once, each on a thread of its
+    own. One after the other, every robot's e-stop waited for the closing of the ones
+    after it (a Zenoh session's close took up to 5 s, measured), so the first robot's
+    came last, seconds late, and a supervisor that gave up killed the process with some
+    e-stops never sent (the boards' watchdogs still stop the wheels). ``realtime``: an
+    agent made this thread real-time when it opened; it goes on as it came."""
+    entered = _Entered()
+    try:
+        yield entered
+    except BaseException as exc:
+        _close_all(entered.managers, exc)
+        raise
+    else:
+        _close_all(entered.managers, None)
+    finally:
+        if realtime:
+            make_thread_normal()
+
+
+def _close_all(managers: Sequence[contextlib.AbstractContextManager[ControlLoop]],
+               exc: BaseException | None) -> None:
+    """Exit every manager with ``exc`` (None: a clean end), all at once; the first error
+    an exit raises is raised once every one has ended, unless ``exc`` is already on its
+    way."""
+    errors: list[BaseException] = []
+    kind = None if exc is None else type(exc)
+    tb = None if exc is None else exc.__traceback__
+
+    def close(cm: contextlib.AbstractContextManager[ControlLoop]) -> None:
+        try:
+            cm.__exit__(kind, exc, tb)
+        except BaseException as err:  # kept, and raised below
+            if err is not exc:
+                errors.append(err)
+
+    threads = [threading.Thread(target=close, args=(cm,), name="closing", daemon=True)
+               for cm in managers]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors and exc is None:
+        raise errors[0]
+
+
 def run_together(
     agents: Sequence[Agent],
     stop: threading.Event,
@@ -114,9 +173,9 @@ def run_together(
     For a host that emulates several robots in one process: its K loops never wait for
     one another's interpreter lock. Each runs in a slot of its own, ``k / K`` of the
     period after the first, so that no step moves another's start. Each agent opens as in
-    :meth:`Agent.run <fleet.runtime.agent.Agent.run>`, in order, and closes in the
-    reverse order; an error in one ends them all, each with its e-stop engaged (the end
-    of ``duration_s`` only zeroes the wheels, as for one agent).
+    :meth:`Agent.run <fleet.runtime.agent.Agent.run>`, in order, and they close all at
+    once (:func:`_closed_together`); an error in one ends them all, each with its e-stop
+    engaged (the end of ``duration_s`` only zeroes the wheels, as for one agent).
     """
     if not agents:
         raise ValueError("run_together needs at least one agent")
@@ -126,8 +185,8 @@ def run_together(
     ids = [a.robot_id for a in agents]
     if len(set(ids)) != len(ids):
         raise FleetError(f"run_together runs each robot once, got {', '.join(ids)}")
-    with contextlib.ExitStack() as stack:
-        loops = [stack.enter_context(_opened(a, stop)) for a in agents]
+    with _closed_together(any(a.rt_priority for a in agents)) as stack:
+        loops = [stack.enter(_opened(a, stop)) for a in agents]
         if rt_all_threads:
             make_process_realtime(rt_all_threads)
         start = time.monotonic()

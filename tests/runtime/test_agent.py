@@ -561,6 +561,44 @@ def test_an_error_in_one_agent_run_together_e_stops_them_all(
         fleet.errors.clear()
 
 
+@pytest.mark.timeout(60)
+def test_run_together_stops_every_robot_at_once_however_slow_a_close(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Stopping agents run together engages every robot's e-stop at once: r2 (the last
+    opened) takes 3 s to close its bus, and r1's e-stop does not wait for it (one after
+    the other it came after r2's whole close)."""
+    from fleet.net.bus import Bus
+
+    slow_s = 3.0
+    close = Bus.close
+
+    def slow_close(self: Bus) -> None:
+        if self.robot_id == "r2":
+            time.sleep(slow_s)
+        close(self)
+
+    monkeypatch.setattr(Bus, "close", slow_close)
+    robots = {"r1": ((0.0, 0.0), (1.0, 1.5)), "r2": ((0.5, 0.0), (2.5, 3.0))}
+    with _fleet(robots, shared=True, together=True) as fleet:
+        assert _wait(lambda: all(a.bus is not None for a in fleet.agents.values()), 15.0)
+        assert _wait(lambda: not any(fleet.emu.boards[r].estopped for r in robots), 5.0)
+        fleet.stops["r1"].set()  # one event stops them all
+        t0 = time.monotonic()
+        engaged: dict[str, float] = {}
+        while len(engaged) < len(robots) and time.monotonic() - t0 < 2 * slow_s:
+            for rid in robots:
+                if rid not in engaged and fleet.emu.boards[rid].estopped:
+                    engaged[rid] = time.monotonic() - t0
+            time.sleep(0.01)
+        print(f"e-stops engaged after the stop (s): {engaged}")
+        assert set(engaged) == set(robots), engaged
+        assert max(engaged.values()) < 1.0, engaged
+        fleet.stop("r1", timeout_s=2 * slow_s + 5.0)
+        for rid in robots:
+            assert fleet.agents[rid].stats.estop_engaged, rid
+
+
 AGENT_CONFIG = """
 [[robots]]
 id = "r1"
