@@ -55,8 +55,10 @@ AnalysisError.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 
 import numpy as np
 from numpy.typing import NDArray
@@ -550,17 +552,66 @@ TIE = 1e-6
 def _in_parallel(job: _Job, chains: list[list[tuple[int, TimingDraw]]]) -> list[_Judged]:
     """Every chain but the first in a forked child process each, the first here; one
     after the other where processes cannot be forked (a spawned child would import the
-    caller's main module again, which a script without a main guard does not allow)."""
+    caller's main module again, which a script without a main guard does not allow).
+    The children ignore Ctrl-C: the caller ends them when it leaves early."""
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
 
     if "fork" not in mp.get_all_start_methods():
         return [w for chain in chains for w in _walk_chain(job, chain)]
-    with ProcessPoolExecutor(max_workers=len(chains) - 1,
-                             mp_context=mp.get_context("fork")) as pool:
-        others = [pool.submit(_walk_chain, job, chain) for chain in chains[1:]]
-        mine = _walk_chain(job, chains[0])
-        return mine + [w for f in others for w in f.result()]
+    ctx = mp.get_context("fork")
+    children = []
+    try:
+        for chain in chains[1:]:
+            recv, send = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_child, args=(job, chain, send), daemon=True,
+                               name="asbuilt-chain")
+            proc.start()
+            send.close()
+            children.append((proc, recv))
+        out = _walk_chain(job, chains[0])
+        for proc, recv in children:
+            try:
+                ok, got = recv.recv()
+            except EOFError:
+                proc.join()
+                raise AnalysisError(
+                    f"the as-built verdict's second walk ended without its result (exit "
+                    f"{proc.exitcode}); run it again, or with one process") from None
+            if not ok:
+                raise got
+            out += got
+        for proc, _ in children:
+            proc.join()
+        return out
+    finally:
+        for proc, recv in children:
+            if proc.exitcode is None:  # left early (Ctrl-C, an error here)
+                proc.terminate()
+                proc.join()
+            recv.close()
+
+
+def _child(job: _Job, chain: Sequence[tuple[int, TimingDraw]], conn: Connection) -> None:
+    import os
+    import signal
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def orphaned() -> None:
+        # a caller killed outright (SIGTERM, SIGKILL) cannot end its child: it ends itself
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        os._exit(1)
+
+    threading.Thread(target=orphaned, name="parent-watch", daemon=True).start()
+    try:
+        conn.send((True, _walk_chain(job, chain)))
+    except Exception as exc:  # the caller raises it
+        conn.send((False, exc))
+    finally:
+        conn.close()
 
 
 def _as_one_chain(judged: list[_Judged], candidates: Sequence[TimingDraw],

@@ -209,3 +209,26 @@ def test_a_fleet_unstable_at_its_delays_gets_the_same_verdict() -> None:
     _same(new, asbuilt.asbuilt_verdict(*args, **kw))
     assert not new.stable and new.delay_scale_margin < 1.0
     assert asbuilt_sparse.asbuilt_verdict(*args, **kw, workers=2) == new
+
+
+@pytest.mark.timeout(60)
+def test_an_error_in_the_child_walk_reaches_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The second chain's walk fails in its child process: the caller raises that
+    error, after its own chain, and no child is left."""
+    import multiprocessing as mp
+
+    from fleet.errors import AnalysisError
+
+    walk = asbuilt_sparse._walk_chain
+
+    def failing(job, chain):  # type: ignore[no-untyped-def]
+        if chain[0][0] == 1:  # the chain of the second draw: the child's
+            raise AnalysisError("the child's walk failed")
+        return walk(job, chain)
+
+    monkeypatch.setattr(asbuilt_sparse, "_walk_chain", failing)  # the fork inherits it
+    topo = _ring(6, 0.1)
+    with pytest.raises(AnalysisError, match="the child's walk failed"):
+        asbuilt_sparse.asbuilt_verdict(topo, 1.0, 1.4, (1.0, 2.0), (KALMAN,) * topo.n,
+                                       draws=4, scale_cap=2.0, workers=2)
+    assert mp.active_children() == []
