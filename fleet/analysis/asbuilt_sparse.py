@@ -479,10 +479,7 @@ def asbuilt_verdict(
                timing is not None)
     chains = [list(enumerate(candidates))[c::CHAINS] for c in range(CHAINS)]
     chains = [c for c in chains if c]
-    if workers >= 2 and len(chains) >= 2:
-        judged = _in_parallel(job, chains)
-    else:
-        judged = [w for chain in chains for w in _walk_chain(job, chain)]
+    judged = _walk_chains(job, chains, workers)
     return _as_one_chain(judged, candidates, zeta_range, scale_cap, timing is not None)
 
 
@@ -549,14 +546,16 @@ def _walk_chain(job: _Job, chain: Sequence[tuple[int, TimingDraw]]) -> list[_Jud
 TIE = 1e-6
 
 
-def _in_parallel(job: _Job, chains: list[list[tuple[int, TimingDraw]]]) -> list[_Judged]:
-    """Every chain but the first in a forked child process each, the first here; one
-    after the other where processes cannot be forked (a spawned child would import the
-    caller's main module again, which a script without a main guard does not allow).
-    The children ignore Ctrl-C: the caller ends them when it leaves early."""
+def _walk_chains(job: _Job, chains: list[list[tuple[int, TimingDraw]]],
+                 workers: int) -> list[_Judged]:
+    """With ``workers`` of 2 or more, every chain but the first in a forked child
+    process each and the first here; else, or where processes cannot be forked (a
+    spawned child would import the caller's main module again, which a script without a
+    main guard does not allow), one after the other. The children ignore Ctrl-C: the
+    caller ends them when it leaves early."""
     import multiprocessing as mp
 
-    if "fork" not in mp.get_all_start_methods():
+    if workers < 2 or len(chains) < 2 or "fork" not in mp.get_all_start_methods():
         return [w for chain in chains for w in _walk_chain(job, chain)]
     ctx = mp.get_context("fork")
     children = []

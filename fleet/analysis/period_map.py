@@ -31,6 +31,8 @@ are the same, with their multiplicities; only the count of zeros differs
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
@@ -43,13 +45,13 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
+@dataclass(frozen=True)
 class PeriodMap:
     """``M`` on ``(X, V_1, ..., V_Q)`` and the translation's fixed vector ``e`` (``M e =
     e``: every position moved by one, nothing else)."""
 
-    def __init__(self, matrix: FloatArray, translation: FloatArray) -> None:
-        self.matrix = matrix
-        self.translation = translation
+    matrix: FloatArray
+    translation: FloatArray
 
     @property
     def size(self) -> int:

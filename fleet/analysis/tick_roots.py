@@ -16,7 +16,6 @@ uses it only where its error cannot change a verdict, and refines with :func:`re
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,11 +62,14 @@ class _Factor:
         self.dense = system.dim <= DENSE_F
         if self.dense:
             F, dF, H = system.dense(mu)
-            with warnings.catch_warnings():
-                # F is singular at a root, to the last digit at times: that is no fault
-                # (the solves then give the null vector, which is what Newton wants)
-                warnings.simplefilter("ignore", sla.LinAlgWarning)
-                self.lu = sla.lu_factor(F, check_finite=False)
+            # lu_factor's own LAPACK call, without its warning: F is singular at a root,
+            # to the last digit at times, which is no fault (the solves then give the
+            # null vector Newton wants)
+            getrf, = sla.get_lapack_funcs(("getrf",), (F,))
+            lu, piv, info = getrf(F)
+            if info < 0:
+                raise ValueError(f"getrf: illegal argument {-info}")
+            self.lu = (lu, piv)
             self.dF = dF
         else:
             Fs, dFs, H = system.sparse(mu)
